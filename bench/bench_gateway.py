@@ -35,7 +35,7 @@ def _session(endpoint: str):
     return open_session(BusSettings(mode="router", listen=(endpoint,)))
 
 
-def measure(n: int, rt_priority: int, log_path: str) -> dict:
+def measure(n: int, rt_priority: int, log_path: str, cpu_latency_us: int = -1) -> dict:
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     sink = socket.socket()
     sink.bind(("127.0.0.1", 0))
@@ -47,7 +47,8 @@ def measure(n: int, rt_priority: int, log_path: str) -> dict:
     exe = os.path.join(os.path.dirname(sys.executable), "cellguard-abb-gateway")
     log = open(log_path, "wb")
     proc = subprocess.Popen([exe, "-m", "client", "-e", endpoint, "--controller", f"tcp://127.0.0.1:{port}",
-                             "--rt-priority", str(rt_priority)], stdout=log, stderr=log)
+                             "--rt-priority", str(rt_priority), "--cpu-latency-us", str(cpu_latency_us)],
+                            stdout=log, stderr=log)
     conn, _ = sink.accept()
     stop = threading.Event()
 
@@ -99,7 +100,11 @@ def run(results_dir: str, *, n: int = int(os.environ.get("CELLGUARD_BENCH_GATEWA
     out = {"target_p99_ms": TARGET_P99_MS, "rate_hz": 500}
     out["normal"] = measure(n, 0, os.path.join(results_dir, "gateway_normal.log"))
     out["rt_priority_10"] = measure(n, 10, os.path.join(results_dir, "gateway_rt.log"))
-    out["meets_target"] = {k: out[k]["arrival_to_written_ms"]["p99"] <= TARGET_P99_MS for k in ("normal", "rt_priority_10")}
+    # SCHED_FIFO plus a PM QoS request of 0 us: idle CPUs poll instead of sleeping, so the
+    # gateway's code does not run cold after every 2 ms of idling.
+    out["rt_priority_10_cpu_latency_0us"] = measure(n, 10, os.path.join(results_dir, "gateway_rt_qos.log"), 0)
+    modes = ("normal", "rt_priority_10", "rt_priority_10_cpu_latency_0us")
+    out["meets_target"] = {k: out[k]["arrival_to_written_ms"]["p99"] <= TARGET_P99_MS for k in modes}
     with open(os.path.join(results_dir, "gateway.json"), "w") as fh:
         json.dump(out, fh, indent=2)
     print(json.dumps(out, indent=2))

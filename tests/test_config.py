@@ -71,3 +71,32 @@ def test_base_from_mocap_must_be_rigid():
     bad[0] = 2.0
     with pytest.raises(ConfigError, match="rigid"):
         load_settings("mocap", MocapSettings, flags={"base_from_mocap": json.dumps(bad)}, env={})
+
+
+def test_cpu_latency_request(tmp_path, monkeypatch):
+    """--cpu-latency-us reaches the bus settings; the request writes the value as a native
+    int to the PM QoS device and holds it open; none is made for -1 or a missing device."""
+    import logging
+    import struct
+
+    from cellguard.service import request_cpu_latency
+
+    monkeypatch.delenv("CELLGUARD_CPU_LATENCY_US", raising=False)
+    bus, _ = parse_service_args("mocap", MocapSettings, ["--cpu-latency-us", "0"])
+    assert bus.cpu_latency_us == 0
+    assert parse_service_args("mocap", MocapSettings, [])[0].cpu_latency_us == -1
+    with pytest.raises(ConfigError, match="cpu_latency_us"):
+        BusSettings(cpu_latency_us=-5)
+    log = logging.getLogger("test")
+    device = tmp_path / "cpu_dma_latency"
+    device.write_bytes(b"")
+    fd = request_cpu_latency(25, log, device=str(device))
+    try:
+        assert fd is not None
+        assert struct.unpack("i", device.read_bytes()) == (25,)
+    finally:
+        import os
+
+        os.close(fd)
+    assert request_cpu_latency(-1, log, device=str(device)) is None
+    assert request_cpu_latency(0, log, device=str(tmp_path / "absent")) is None

@@ -361,3 +361,29 @@ def test_broad_phase_never_changes_the_answer():
         full = ws_cad.min_distance(q, segs, pairs=True)
         assert fast.distance_m == pytest.approx(full.distance_m, abs=1e-12)
         assert fast.n_exact_queries <= full.n_exact_queries
+
+
+def test_cached_capsule_axis_is_never_farther_than_the_real_one(tmp_path):
+    """Human axes against meshes use cached canonical axes, at most AXIS_LENGTH_STEP_M/2
+    longer at each end: end-on, the distance may be that much smaller, never larger."""
+    from cellguard.workspace import AXIS_LENGTH_STEP_M
+
+    box = tmp_path / "box.stl"
+    trimesh.creation.box(extents=(0.1, 0.1, 0.1)).export(box)
+    model = load_robot_model(tool={"kind": "mesh", "mesh_path": str(box), "name": "tool"})
+    ws_box = Workspace(model)
+    q = np.zeros(6)
+    flange = model.chain.link_poses(q)[model.chain.link_index("flange")]
+    centre, x_axis, y_axis = flange[:3, 3], flange[:3, 0], flange[:3, 1]
+    gap_m, radius_m = 0.08, 0.03
+    for length_m in np.linspace(0.2, 0.2 + 7 * AXIS_LENGTH_STEP_M, 29):
+        near = centre + x_axis * (0.05 + gap_m)
+        end_on = HumanSegment("hand", near + x_axis * length_m, near, radius_m)
+        r = ws_box.min_distance(q, [end_on])
+        assert r.robot_link == "tool"
+        exact = gap_m - radius_m
+        assert exact - AXIS_LENGTH_STEP_M / 2 - 1e-5 <= r.distance_m <= exact + 1e-9, (length_m, r.distance_m)
+        # side-on (closest point inside the axis): the extension changes nothing
+        mid = centre + x_axis * (0.05 + gap_m)
+        side_on = HumanSegment("hand", mid - y_axis * length_m / 2, mid + y_axis * length_m / 2, radius_m)
+        assert ws_box.min_distance(q, [side_on]).distance_m == pytest.approx(exact, abs=1e-5)

@@ -50,12 +50,15 @@ class BusSettings:
     zenoh_config_file: str = ""              # a Zenoh JSON5 config file
     zenoh: dict = field(default_factory=dict, compare=False, hash=False)  # from the cellguard config file
     rt_priority: int = 0                     # process: SCHED_FIFO priority 1..99, 0 = normal scheduling
+    cpu_latency_us: int = -1                 # process: PM QoS CPU wake-up latency request (us), -1 = none
 
     def __post_init__(self):
         if self.mode not in ("peer", "client", "router"):
             raise ConfigError(f"mode {self.mode!r}: must be one of peer, client, router")
         if not 0 <= self.rt_priority <= 99:
             raise ConfigError(f"rt_priority {self.rt_priority}: must be within 0..99 (0 = normal scheduling)")
+        if not -1 <= self.cpu_latency_us <= 100_000:
+            raise ConfigError(f"cpu_latency_us {self.cpu_latency_us}: must be within 0..100000 us (-1 = no request)")
         for name in ("cell", "robot"):
             value = getattr(self, name)
             if not value or any(c in value for c in "/*$?#@ "):
@@ -158,6 +161,9 @@ def add_bus_flags(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--robot", help=f"robot name in key expressions (default {DEFAULT_ROBOT})")
     g.add_argument("--rt-priority", type=int, help="run with SCHED_FIFO at this priority (1..99; needs root "
                                                    "or CAP_SYS_NICE; default 0 = normal scheduling)")
+    g.add_argument("--cpu-latency-us", type=int, help="hold a PM QoS request for CPU wake-up latency <= this (us) "
+                                                      "while running (/dev/cpu_dma_latency, Linux, root; 0 keeps "
+                                                      "idle CPUs out of deep sleep states; default -1 = no request)")
 
 
 def add_settings_flags(parser: argparse.ArgumentParser, settings_cls, *, skip=()) -> None:
@@ -209,12 +215,12 @@ def load_bus(args: argparse.Namespace, *, file_data: dict | None = None, env=Non
     env = os.environ if env is None else env
     file_data = file_data or {}
     layers: list[tuple[str, dict]] = []
-    file_layer = {k: file_data[k] for k in ("cell", "robot", "rt_priority") if k in file_data}
+    file_layer = {k: file_data[k] for k in ("cell", "robot", "rt_priority", "cpu_latency_us") if k in file_data}
     if "zenoh" in file_data:
         file_layer["zenoh"] = file_data["zenoh"]
     layers.append(("config file", file_layer))
     env_layer = {}
-    for name in ("cell", "robot", "mode", "connect", "listen", "rt_priority"):
+    for name in ("cell", "robot", "mode", "connect", "listen", "rt_priority", "cpu_latency_us"):
         var = "CELLGUARD_" + name.upper()
         if var in env:
             env_layer[name] = env[var]
@@ -222,7 +228,7 @@ def load_bus(args: argparse.Namespace, *, file_data: dict | None = None, env=Non
         env_layer["zenoh_config_file"] = env["ZENOH_CONFIG"]
     layers.append(("environment", env_layer))
     flag_layer = {}
-    for name in ("cell", "robot", "mode", "connect", "listen", "multicast_scouting", "rt_priority"):
+    for name in ("cell", "robot", "mode", "connect", "listen", "multicast_scouting", "rt_priority", "cpu_latency_us"):
         value = getattr(args, name, None)
         if value is not None:
             flag_layer[name] = value

@@ -18,6 +18,7 @@ Exceptions
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 
 import numpy as np
@@ -153,24 +154,31 @@ def z_axis_frame(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """A (4, 4) frame centred at the midpoint of a-b whose +z axis points from a to b.
 
     Used to express capsules/cylinders (z-aligned and centred in URDF and fcl).
-    For a == b the frame is axis-aligned.
+    For a == b the frame is axis-aligned. Scalar arithmetic: this runs per segment per
+    distance cycle, where numpy's small-array calls (cross, norm) cost tens of µs.
     """
-    a = np.asarray(a, dtype=float)
-    b = np.asarray(b, dtype=float)
+    ax, ay, az = (float(v) for v in a)
+    bx, by, bz = (float(v) for v in b)
     out = np.eye(4)
-    out[:3, 3] = 0.5 * (a + b)
-    d = b - a
-    n = float(np.linalg.norm(d))
+    out[0, 3] = 0.5 * (ax + bx)
+    out[1, 3] = 0.5 * (ay + by)
+    out[2, 3] = 0.5 * (az + bz)
+    dx, dy, dz = bx - ax, by - ay, bz - az
+    n = math.sqrt(dx * dx + dy * dy + dz * dz)
     if n < 1e-12:
         return out
-    z = d / n
-    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    out[:3, 0] = x
-    out[:3, 1] = y
-    out[:3, 2] = z
+    zx, zy, zz = dx / n, dy / n, dz / n
+    # x = helper x z, with helper = e_x unless z is near e_x (then e_y)
+    if abs(zx) < 0.9:
+        xx, xy, xz = 0.0, -zz, zy
+    else:
+        xx, xy, xz = zz, 0.0, -zx
+    k = math.sqrt(xx * xx + xy * xy + xz * xz)
+    xx, xy, xz = xx / k, xy / k, xz / k
+    yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
+    out[:3, 0] = (xx, xy, xz)
+    out[:3, 1] = (yx, yy, yz)
+    out[:3, 2] = (zx, zy, zz)
     return out
 
 

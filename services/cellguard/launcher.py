@@ -182,6 +182,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rt-priority", type=int, default=0,
                    help="SCHED_FIFO priority for the safety loop's processes (mocap, joints, distance, governor, "
                         "abb-gateway, emulator); needs root or CAP_SYS_NICE; default 0 = normal scheduling")
+    p.add_argument("--cpu-latency-us", type=int, default=-1,
+                   help="the safety loop's services hold a PM QoS CPU wake-up latency request of this many us "
+                        "(0 keeps idle CPUs out of deep sleep; Linux, root); default -1 = no request")
     return p
 
 
@@ -236,6 +239,8 @@ def up(argv=None) -> int:
             }
             for name in SERVICE_ORDER:
                 rt = ["--rt-priority", str(args.rt_priority)] if args.rt_priority and name in LOOP_SERVICES else []
+                if args.cpu_latency_us >= 0 and name in LOOP_SERVICES:
+                    rt += ["--cpu-latency-us", str(args.cpu_latency_us)]
                 cell.start(name, common + rt + per_service[name])
                 if name == "recorder":
                     _wait_for_health(status, cell, {"recorder"}, stop_requested, timeout_s=args.startup_timeout_s)

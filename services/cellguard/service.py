@@ -21,6 +21,7 @@ import faulthandler
 import logging
 import os
 import signal
+import struct
 import sys
 import threading
 import time
@@ -97,6 +98,25 @@ def apply_rt_priority(priority: int, log: logging.Logger) -> bool:
     return True
 
 
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+
+
+def request_cpu_latency(latency_us: int, log: logging.Logger, device: str = CPU_LATENCY_DEVICE) -> int | None:
+    """Hold a Linux PM QoS request: idle CPUs wake within ``latency_us`` (0 = stay out of
+    deep idle states). The request lasts while the returned file descriptor stays open
+    (for the life of the process); None when not requested or not possible."""
+    if latency_us < 0:
+        return None
+    try:
+        fd = os.open(device, os.O_WRONLY)
+        os.write(fd, struct.pack("i", latency_us))
+    except OSError as exc:
+        log.warning("cannot request CPU latency %d us via %s (%s): none held", latency_us, device, exc)
+        return None
+    log.info("holding a CPU wake-up latency request of %d us (%s)", latency_us, device)
+    return fd
+
+
 class ServiceRuntime:
     def __init__(self, service: str, bus: BusSettings, settings, *, source_id: str | None = None,
                  install_signals: bool = True):
@@ -126,6 +146,7 @@ class ServiceRuntime:
             install_stop_handlers()
         # Before Zenoh starts its threads, so they inherit the scheduling policy.
         apply_rt_priority(self.bus.rt_priority, self.log)
+        self._cpu_latency_fd = request_cpu_latency(self.bus.cpu_latency_us, self.log)
         self.session = open_session(self.bus)
         self._health_pub = Publisher(self.session, self.bus, f"health/{self.service}", express=False)
         self._health_stamper = Stamper(self.source_id)
@@ -174,6 +195,8 @@ class ServiceRuntime:
             except Exception:
                 pass
         self.session.close()
+        if self._cpu_latency_fd is not None:
+            os.close(self._cpu_latency_fd)   # ends the PM QoS request
         faulthandler.cancel_dump_traceback_later()
         self.log.info("stopped")
         return False

@@ -67,6 +67,12 @@ HUMAN_SHAPES = ("capsule", "cylinder")
 JOINT_LIMIT_TOLERANCE_RAD = 1e-6
 MIN_SEGMENT_LENGTH_M = 1e-6
 FCL_TOLERANCE_M = 1e-6
+# Human capsule axes go to fcl as canonical collinear triangles, built once per length
+# rounded UP to this step and centred on the real axis: the cached axis contains the real
+# one and is at most half a step longer at each end, so a distance to it is never larger
+# than the distance to the real axis and at most this much smaller.
+AXIS_LENGTH_STEP_M = 1e-5
+AXIS_CACHE_SIZE = 512
 
 
 def _point3(value, field_name: str) -> np.ndarray:
@@ -216,6 +222,8 @@ class _FclBody:
     link_index: int
     link_from_geometry: np.ndarray
     obj: object  # fcl.CollisionObject
+    is_mesh: bool
+    at_link_origin: bool  # link_from_geometry is the identity (no per-call product)
 
 
 class Workspace:
@@ -247,7 +255,8 @@ class Workspace:
                 cap_prim.append(prim)
             geom = self._fcl_geometry(prim)
             obj = fcl.CollisionObject(geom, fcl.Transform())
-            body = _FclBody(prim, li, np.array(prim.link_from_geometry), obj)
+            lfg = np.array(prim.link_from_geometry)
+            body = _FclBody(prim, li, lfg, obj, prim.kind == "mesh", bool(np.array_equal(lfg, np.eye(4))))
             self._fcl_bodies.append(body)
             for a, b, r in _bounding_capsules(prim):
                 bound_owner.append(len(self._fcl_bodies) - 1)
@@ -273,7 +282,9 @@ class Workspace:
         self._bound_b = np.array(bound_b, dtype=float).reshape(-1, 3)
         self._bound_r = np.array(bound_r, dtype=float)
         self._deviation = np.array([p.deviation_m for p in model.primitives], dtype=float)
+        self._deviation_list = self._deviation.tolist()
         self._request = fcl.DistanceRequest(enable_nearest_points=True, enable_signed_distance=True)
+        self._axis_cache: dict[int, object] = {}  # length steps -> fcl.BVHModel, LRU order
 
     # ------------------------------------------------------------------ build helpers
     def _fcl_geometry(self, prim: Primitive):
@@ -383,46 +394,50 @@ class Workspace:
         if need.any():
             pi_idx, si_idx = np.nonzero(need)
             lb = self._lower_bounds(poses, pi_idx, si_idx, h_a, h_b, h_r)
-            order = np.argsort(lb, kind="stable")
-            human_objs: dict[int, object] = {}
+            order = np.argsort(lb, kind="stable").tolist()
+            lb_list, pi_list, si_list = lb.tolist(), pi_idx.tolist(), si_idx.tolist()
+            fcl = self._fcl
+            bodies, deviation, request = self._fcl_bodies, self._deviation_list, self._request
+            human_objs: dict[tuple[int, bool], object] = {}
+            placed: set[int] = set()
             for k in order:
-                bound = float(lb[k])
-                pi, si = int(pi_idx[k]), int(si_idx[k])
-                if not pairs and bound >= best_d:
+                if not pairs and lb_list[k] >= best_d:
                     break
-                body = self._fcl_bodies[pi]
+                pi, si = pi_list[k], si_list[k]
+                body = bodies[pi]
                 seg = segs[si]
                 # Mesh vs capsule: distance from the mesh to the capsule's axis segment
                 # (a collinear triangle, exact triangle-triangle distance in fcl's
                 # BVH-BVH traversal) minus the radius. Much faster and more accurate
                 # than GJK against an fcl.Capsule. Everything else: fcl shape queries.
-                as_segment = body.primitive.kind == "mesh" and seg.shape == "capsule"
+                as_segment = body.is_mesh and seg.shape == "capsule"
                 key = (si, as_segment)
-                if key not in human_objs:
-                    human_objs[key] = self._human_object(seg, as_segment=as_segment)
-                base_from_geom = poses[body.link_index] @ body.link_from_geometry
-                body.obj.setTransform(self._fcl.Transform(base_from_geom[:3, :3], base_from_geom[:3, 3]))
-                res = self._fcl.DistanceResult()
-                raw = float(self._fcl.distance(body.obj, human_objs[key], self._request, res))
+                human = human_objs.get(key)
+                if human is None:
+                    human = human_objs[key] = self._axis_object(seg) if as_segment else self._human_object(seg)
+                if pi not in placed:
+                    placed.add(pi)
+                    pose = poses[body.link_index]
+                    if not body.at_link_origin:
+                        pose = pose @ body.link_from_geometry
+                    body.obj.setTransform(fcl.Transform(pose[:3, :3], pose[:3, 3]))
+                res = fcl.DistanceResult()
+                raw = fcl.distance(body.obj, human, request, res)
                 n_queries += 1
-                rp = np.array(res.nearest_points[0], dtype=float)
-                hp = np.array(res.nearest_points[1], dtype=float)
+                rp, hp = res.nearest_points
                 if as_segment:
                     raw_axis = raw
                     raw = raw - seg.radius_m
                     if raw_axis > 1e-12:
                         hp = hp + (rp - hp) * (seg.radius_m / raw_axis)
-                if raw <= 0.0:
-                    d = -1.0
-                else:
-                    d = raw - FCL_TOLERANCE_M - float(self._deviation[pi])
+                d = raw - FCL_TOLERANCE_M - deviation[pi] if raw > 0.0 else -1.0
                 if pairs:
-                    table.append(PairDistance(body.primitive.body, segs[si].name, max(d, 0.0), rp, hp))
+                    table.append(PairDistance(body.primitive.body, seg.name, max(d, 0.0), np.array(rp), np.array(hp)))
                 if d < best_d:
                     best_d = d
-                    best = (rp, hp, body.primitive.body, segs[si].name)
-                if best_d <= 0.0 and not pairs:
-                    break
+                    best = (rp, hp, body.primitive.body, seg.name)
+                    if best_d <= 0.0 and not pairs:
+                        break
 
         if best is None:
             raise InvalidInput("model", "robot model has no collision geometry")
@@ -430,8 +445,8 @@ class Workspace:
         penetrating = best_d <= 0.0
         if penetrating:
             hp = rp
-        rp = readonly(rp)
-        hp = readonly(hp)
+        rp = readonly(np.array(rp, dtype=float))
+        hp = readonly(np.array(hp, dtype=float))
         return DistanceResult(
             distance_m=0.0 if penetrating else best_d,
             penetrating=bool(penetrating),
@@ -478,15 +493,27 @@ class Workspace:
         per_prim = np.maximum(per_prim, whole)
         return per_prim[pi_idx, si_idx] - self._deviation[pi_idx]
 
-    def _human_object(self, seg: HumanSegment, *, as_segment: bool = False):
+    def _axis_object(self, seg: HumanSegment):
+        """The capsule's axis as an fcl object placed in the base frame (see
+        ``AXIS_LENGTH_STEP_M``): a canonical collinear triangle from the cache, moved by a
+        rigid transform, so no BVH is built per call."""
         fcl = self._fcl
-        if as_segment:
-            # The axis a-b as one collinear triangle (a, midpoint, b).
-            bvh = fcl.BVHModel()
-            bvh.beginModel(3, 1)
-            bvh.addSubModel(np.stack([seg.a, 0.5 * (seg.a + seg.b), seg.b]), _ONE_TRIANGLE)
-            bvh.endModel()
-            return fcl.CollisionObject(bvh, fcl.Transform())
+        steps = max(1, math.ceil(seg.length_m / AXIS_LENGTH_STEP_M - 1e-9))
+        geom = self._axis_cache.pop(steps, None)
+        if geom is None:
+            half = 0.5 * steps * AXIS_LENGTH_STEP_M
+            geom = fcl.BVHModel()
+            geom.beginModel(3, 1)
+            geom.addSubModel(np.array([[0.0, 0.0, -half], [0.0, 0.0, 0.0], [0.0, 0.0, half]]), _ONE_TRIANGLE)
+            geom.endModel()
+            if len(self._axis_cache) >= AXIS_CACHE_SIZE:
+                self._axis_cache.pop(next(iter(self._axis_cache)))
+        self._axis_cache[steps] = geom  # most recently used last
+        frame = z_axis_frame(seg.a, seg.b)
+        return fcl.CollisionObject(geom, fcl.Transform(frame[:3, :3], frame[:3, 3]))
+
+    def _human_object(self, seg: HumanSegment):
+        fcl = self._fcl
         frame = z_axis_frame(seg.a, seg.b)
         length = seg.length_m
         if seg.shape == "capsule":

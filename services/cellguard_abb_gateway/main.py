@@ -19,11 +19,14 @@ arrives within ``valid_for_ms``.
 
 from __future__ import annotations
 
+import queue
 import sys
+import threading
 import time
 from dataclasses import dataclass
 
 from cellguard import wire
+from cellguard.bus import Received
 from cellguard.config import ConfigError, parse_service_args
 from cellguard.messages import MessageError, Stamper, add_trace, check_speed_command, decode_received, now_ns
 from cellguard.service import ServiceRuntime
@@ -204,69 +207,123 @@ def run(bus, settings: GatewaySettings) -> None:
             return
         gate = CommandGate(settings.governor_source_id, max_delay_s=settings.command_max_delay_s,
                            restart_quiet_s=settings.command_stale_s)
-        inbox = rt.inbox()
-        inbox.subscribe(rt.session, rt.key("speed_cmd"), "cmd")
+        writer = SpeedWriter(rt, link, gate, settings)
+        subscriber = rt.session.declare_subscriber(rt.key("speed_cmd"), writer.on_sample)
         joints_watch = JointsWatch(settings.joints_stale_s)
-        last_cmd: pb.SpeedCommand | None = None
-        last_cmd_mono = 0.0
-        last_write_mono = 0.0
         try:
             while rt.running:
-                timeout = max(0.0, last_write_mono + settings.heartbeat_period_s - time.monotonic())
-                ready = inbox.wait(timeout)
+                writer.publish_records(actuation_pub, actuation_stamper, writer.heartbeat_due_in_s())
                 joints_watch.check(rt, link.connected, last_frame_mono[0])
-                fresh = None
-                reason = "heartbeat"
-                receive_ns = 0
-                if ready:
-                    rec = inbox.take("cmd")
-                    receive_ns = rec.receive_ns
-                    try:
-                        fresh = gate.accept(rec, now=now_ns(), dropped_total=inbox.dropped.get("cmd", 0))
-                    except MessageError as exc:
-                        rt.error("refused_commands", str(exc))
-                        last_cmd = None  # a refused command ends the right to move
-                        reason = "refused command"
-                    else:
-                        last_cmd, last_cmd_mono = fresh, time.monotonic()
-                        reason = "command"
-                elif time.monotonic() - last_write_mono < settings.heartbeat_period_s:
-                    continue
-                now_mono = time.monotonic()
-                cmd = last_cmd
-                if cmd is None or now_mono - last_cmd_mono > settings.command_stale_s:
-                    if cmd is not None:
-                        reason = f"stale command ({(now_mono - last_cmd_mono) * 1000:.0f} ms old)"
-                        rt.count("stale_command_stops")
-                    elif reason == "heartbeat":
-                        reason = "no command"
-                    override, mode, cmd = 0.0, STOP, None
-                else:
-                    override, mode = cmd.override_percent, cmd.mode
-                    if mode == STOP:
-                        override = 0.0
-                seq = link.write_speed(override, int(mode), settings.valid_for_ms)
-                actuated_ns = now_ns()
-                last_write_mono = time.monotonic()
-                if seq is None:
-                    rt.count("writes_skipped_disconnected")
-                    continue
-                act = pb.Actuation(actuated_stamp_ns=actuated_ns, override_percent=override, mode=mode,
-                                   controller_seq=seq, fresh=fresh is not None and cmd is fresh, reason=reason)
-                if cmd is not None:
-                    act.origin_stamp_ns = cmd.human_stamp_ns
-                    act.command_seq = cmd.header.seq
-                    act.trigger = cmd.trigger
-                if act.fresh:
-                    add_trace(act, "gateway", receive_ns, actuated_ns, upstream=cmd.trace)
-                actuation_stamper.stamp(act)
-                actuation_pub.put(act)
-                rt.count("frames_written")
+                writer.heartbeat()
         finally:
+            try:
+                subscriber.undeclare()
+            except Exception:  # session already closed
+                pass
             # Leave the robot stopped on the way out (the controller would stop anyway
             # once valid_for_ms passes without a frame).
-            link.write_speed(0.0, int(STOP), settings.valid_for_ms)
+            writer.stop_for_exit()
             link.close()
+
+
+class SpeedWriter:
+    """The speed path. Each governor command is checked and written from the Zenoh callback
+    thread itself (no hand-off to another thread: that wake-up was most of the gateway's
+    latency); the service loop writes the heartbeat (the last safe command again, or stop
+    once it is stale) when no frame went out for ``heartbeat_period_s``. One lock orders the
+    two writers. The ``actuation`` records are queued for the loop to publish (telemetry,
+    off the critical path); they carry the stamp taken right after the write."""
+
+    def __init__(self, rt, link: ControllerLink, gate: CommandGate, settings: GatewaySettings):
+        self.rt, self.link, self.gate, self.settings = rt, link, gate, settings
+        self._lock = threading.Lock()
+        self._records: queue.SimpleQueue = queue.SimpleQueue()
+        self.last_cmd: pb.SpeedCommand | None = None
+        self.last_cmd_mono = 0.0
+        self.last_write_mono = 0.0
+
+    # ---- Zenoh callback thread
+    def on_sample(self, sample) -> None:
+        receive_ns = time.time_ns()
+        try:
+            rec = Received(sample.payload.to_bytes(), receive_ns, str(sample.key_expr), str(sample.encoding))
+            with self._lock:
+                try:
+                    # No local ring here: every sample is checked, so any sequence gap is a loss.
+                    fresh = self.gate.accept(rec, now=now_ns(), dropped_total=0)
+                except MessageError as exc:
+                    self.rt.error("refused_commands", str(exc))
+                    self.last_cmd = None  # a refused command ends the right to move
+                    self._write(None, "refused command", receive_ns)
+                else:
+                    self.last_cmd, self.last_cmd_mono = fresh, time.monotonic()
+                    self._write(fresh, "command", receive_ns)
+        except Exception as exc:  # never let a callback die silently: stop and say why
+            self.rt.error("internal", f"speed_cmd callback: {type(exc).__name__}: {exc}")
+            with self._lock:
+                self.last_cmd = None
+                self._write(None, "internal error", receive_ns)
+
+    # ---- service loop
+    def heartbeat_due_in_s(self) -> float:
+        return max(0.0, self.last_write_mono + self.settings.heartbeat_period_s - time.monotonic())
+
+    def heartbeat(self) -> None:
+        with self._lock:
+            if time.monotonic() - self.last_write_mono >= self.settings.heartbeat_period_s:
+                self._write(None, "heartbeat", 0)
+
+    def stop_for_exit(self) -> None:
+        with self._lock:
+            self.last_cmd = None
+            self.link.write_speed(0.0, int(STOP), self.settings.valid_for_ms)
+
+    def publish_records(self, pub, stamper: Stamper, timeout_s: float) -> None:
+        """Publish queued actuation records, waiting up to ``timeout_s`` for the first."""
+        try:
+            act = self._records.get(timeout=timeout_s) if timeout_s > 0 else self._records.get_nowait()
+        except queue.Empty:
+            return
+        while True:
+            stamper.stamp(act)
+            pub.put(act)
+            try:
+                act = self._records.get_nowait()
+            except queue.Empty:
+                return
+
+    # ---- under the lock
+    def _write(self, fresh: pb.SpeedCommand | None, reason: str, receive_ns: int) -> None:
+        settings = self.settings
+        now_mono = time.monotonic()
+        cmd = self.last_cmd
+        if cmd is None or now_mono - self.last_cmd_mono > settings.command_stale_s:
+            if cmd is not None:
+                reason = f"stale command ({(now_mono - self.last_cmd_mono) * 1000:.0f} ms old)"
+                self.rt.count("stale_command_stops")
+            elif reason == "heartbeat":
+                reason = "no command"
+            override, mode, cmd = 0.0, STOP, None
+        else:
+            override, mode = cmd.override_percent, cmd.mode
+            if mode == STOP:
+                override = 0.0
+        seq = self.link.write_speed(override, int(mode), settings.valid_for_ms)
+        actuated_ns = now_ns()
+        self.last_write_mono = time.monotonic()
+        if seq is None:
+            self.rt.count("writes_skipped_disconnected")
+            return
+        act = pb.Actuation(actuated_stamp_ns=actuated_ns, override_percent=override, mode=mode,
+                           controller_seq=seq, fresh=fresh is not None and cmd is fresh, reason=reason)
+        if cmd is not None:
+            act.origin_stamp_ns = cmd.human_stamp_ns
+            act.command_seq = cmd.header.seq
+            act.trigger = cmd.trigger
+        if act.fresh:
+            add_trace(act, "gateway", receive_ns, actuated_ns, upstream=cmd.trace)
+        self._records.put(act)
+        self.rt.count("frames_written")
 
 
 def main(argv=None) -> int:
