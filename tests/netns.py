@@ -70,6 +70,21 @@ def _run(*argv: str, check: bool = True, timeout: float = 20, **kw) -> subproces
     return proc
 
 
+SIOCGIFFLAGS, SIOCSIFFLAGS, IFF_UP = 0x8913, 0x8914, 0x1
+
+
+def set_link_up(ifname: str, up: bool) -> None:
+    """Set an interface of this network namespace up or down (SIOCSIFFLAGS, root)."""
+    import fcntl
+    import struct
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        name = ifname.encode()
+        flags = struct.unpack("16sH14s", fcntl.ioctl(s, SIOCGIFFLAGS, struct.pack("16sH14s", name, 0, b"")))[1]
+        flags = flags | IFF_UP if up else flags & ~IFF_UP
+        fcntl.ioctl(s, SIOCSIFFLAGS, struct.pack("16sH14s", name, flags, b""))
+
+
 _NETNS_REASON: str | None = None
 
 
@@ -362,11 +377,12 @@ class Topology:
 
     # ---- faults ----
     def link_down(self, host: str) -> None:
-        """Pull the host's cable: its bridge port goes down."""
-        _run("ip", "link", "set", self.hosts[host].port_if, "down")
+        """Pull the host's cable: its bridge port goes down (one ioctl, so the fault happens
+        when it is called, not after an ``ip`` process has started)."""
+        set_link_up(self.hosts[host].port_if, False)
 
     def link_up(self, host: str) -> None:
-        _run("ip", "link", "set", self.hosts[host].port_if, "up")
+        set_link_up(self.hosts[host].port_if, True)
 
     def impair(self, host: str, *, delay_ms: float = 0.0, jitter_ms: float = 0.0, loss: float = 0.0,
                duplicate: float = 0.0) -> None:

@@ -9,10 +9,10 @@ emulator's own transition out of RUNNING (a stop frame, its valid_for_ms deadlin
 socket closing), stamped on the same clock. Then the fault is removed and the loop must
 resume by itself, or, for a latched fault, after the operator's action.
 
-The bound asserted is the configured one, 50 ms (every stage's age limit / the controller's
-valid_for_ms) plus one 10 ms detection period, plus a margin for this machine: the stop still
-has to cross two Zenoh hops and two scheduler wake-ups after detection, on two shared, busy
-cores where a hop's p99 is tens of ms (bench/bench_multihost.py measures it). MARGIN_MS below.
+The bound asserted is the configured one: 50 ms (every stage's age limit / the controller's
+valid_for_ms) plus one 10 ms detection period. The services wake when an input's age limit
+runs out (not at their next timer tick), so detection itself takes well under a millisecond
+and the period is what is left for the stop to cross the remaining Zenoh hops and wake-ups.
 
 Faults: SIGKILL (then restart, as systemd's Restart=always would) and SIGSTOP (then SIGCONT)
 of each service; zenohd killed and restarted; each host's link down; on the mocap PC's link,
@@ -44,8 +44,7 @@ pytestmark = [pytest.mark.netns, pytest.mark.slow]
 AGE_LIMIT_MS = 50.0          # human/robot/separation age limits, command_stale_s, valid_for_ms
 DETECTION_PERIOD_MS = 10.0   # distance timer_period_s, governor period_s, gateway heartbeat
 CONFIGURED_BOUND_MS = AGE_LIMIT_MS + DETECTION_PERIOD_MS
-MARGIN_MS = 60.0             # two hops + two wake-ups on 2 busy shared cores (see docstring)
-BOUND_MS = CONFIGURED_BOUND_MS + MARGIN_MS
+BOUND_MS = CONFIGURED_BOUND_MS
 QUIET_S = 1.5                # the robot runs this long without a stop before a fault
 NO_STOP_WINDOW_S = 2.0       # faults that must not stop the robot are watched this long
 
@@ -216,7 +215,7 @@ def cell(tmp_path_factory):
 
 def _write_results(cell) -> None:
     stops = [r["fault_to_stop_ms"] for r in RESULTS.values() if r.get("fault_to_stop_ms") is not None]
-    summary = {"bound_ms": BOUND_MS, "configured_bound_ms": CONFIGURED_BOUND_MS, "margin_ms": MARGIN_MS,
+    summary = {"bound_ms": BOUND_MS, "configured_bound_ms": CONFIGURED_BOUND_MS,
                "netem": cell.topo.netem, "faults": RESULTS,
                "fault_to_stop_ms": {"n": len(stops), "median": statistics.median(stops) if stops else None,
                                     "max": max(stops) if stops else None}}

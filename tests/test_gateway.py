@@ -72,11 +72,13 @@ def test_stop_written_within_stale_limit_when_governor_goes_silent(bus):
         delays_ms.append((first_stop - last_put) * 1000)
     ctrl.stop_reader()
     print("silence-to-stop delays (ms):", [round(d, 1) for d in delays_ms])
-    # The gateway checks at least every heartbeat: stop goes out within stale + one heartbeat;
-    # 25 ms more for scheduling on this shared 2-core machine.
-    assert sorted(delays_ms)[len(delays_ms) // 2] <= (COMMAND_STALE_S + HEARTBEAT_S) * 1000 + 25
-    h = health.get("abb-gateway")
-    assert h.counters.get("stale_command_stops", 0) >= 5
+    # The gateway wakes when the last command goes stale (not at the next heartbeat): stop goes
+    # out at command_stale_s after the last command (which was put 5 ms before last_put);
+    # 15 ms more for scheduling on this shared 2-core machine.
+    assert sorted(delays_ms)[len(delays_ms) // 2] <= COMMAND_STALE_S * 1000 + 15
+    assert min(delays_ms) >= COMMAND_STALE_S * 1000 - 5 - 1, "never before the command went stale"
+    h = health.wait_for("abb-gateway", lambda h: h.counters.get("stale_command_stops", 0) >= 5)
+    assert h.counters["stale_command_stops"] == 5, "one stale-command stop per silence"
 
 
 def test_abb_driver_protocol_is_joints_only(bus):

@@ -98,6 +98,20 @@ def apply_rt_priority(priority: int, log: logging.Logger) -> bool:
     return True
 
 
+# Services wake this long after an input's age limit runs out (so the check sees it expired).
+EXPIRY_SLACK_S = 1e-4
+
+
+def deadline_wait_s(period_s: float, expiry_ns: int, handled_expiry_ns: int, now_ns: int) -> float:
+    """How long a service loop may sleep: one period, or less when an input's age limit runs
+    out sooner (``expiry_ns``, a time_ns; 0 = none). A deadline already acted on
+    (``handled_expiry_ns``) does not shorten the wait again. This is what makes a lost input
+    stop the robot at its age limit rather than up to one period later."""
+    if expiry_ns and expiry_ns != handled_expiry_ns:
+        return max(0.0, min(period_s, (expiry_ns - now_ns) * 1e-9 + EXPIRY_SLACK_S))
+    return period_s
+
+
 CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
 
 

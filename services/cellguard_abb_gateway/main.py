@@ -29,7 +29,7 @@ from cellguard import wire
 from cellguard.bus import Received
 from cellguard.config import ConfigError, parse_service_args
 from cellguard.messages import MessageError, Stamper, add_trace, check_speed_command, decode_received, now_ns
-from cellguard.service import ServiceRuntime
+from cellguard.service import EXPIRY_SLACK_S, ServiceRuntime
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_abb_gateway.controller_link import ControllerAddressError, ControllerLink, parse_controller_url
 
@@ -266,11 +266,19 @@ class SpeedWriter:
 
     # ---- service loop
     def heartbeat_due_in_s(self) -> float:
-        return max(0.0, self.last_write_mono + self.settings.heartbeat_period_s - time.monotonic())
+        """Until the next heartbeat, or sooner when the last command goes stale first (so the
+        stop goes out at command_stale_s, not up to one heartbeat later)."""
+        now = time.monotonic()
+        due = self.last_write_mono + self.settings.heartbeat_period_s - now
+        if self.last_cmd is not None:
+            due = min(due, self.last_cmd_mono + self.settings.command_stale_s + EXPIRY_SLACK_S - now)
+        return max(0.0, due)
 
     def heartbeat(self) -> None:
         with self._lock:
-            if time.monotonic() - self.last_write_mono >= self.settings.heartbeat_period_s:
+            now = time.monotonic()
+            expired = self.last_cmd is not None and now - self.last_cmd_mono > self.settings.command_stale_s
+            if expired or now - self.last_write_mono >= self.settings.heartbeat_period_s:
                 self._write(None, "heartbeat", 0)
 
     def stop_for_exit(self) -> None:
@@ -300,7 +308,8 @@ class SpeedWriter:
         if cmd is None or now_mono - self.last_cmd_mono > settings.command_stale_s:
             if cmd is not None:
                 reason = f"stale command ({(now_mono - self.last_cmd_mono) * 1000:.0f} ms old)"
-                self.rt.count("stale_command_stops")
+                self.rt.count("stale_command_stops")   # once per episode: it is forgotten now
+                self.last_cmd = None
             elif reason == "heartbeat":
                 reason = "no command"
             override, mode, cmd = 0.0, STOP, None

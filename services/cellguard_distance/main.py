@@ -24,7 +24,7 @@ import numpy as np
 from cellguard.config import ConfigError, parse_service_args
 from cellguard.liveliness import LiveSet
 from cellguard.messages import MessageError, Stamper, add_trace, decode_received, now_ns, set_vec3, vec3
-from cellguard.service import ServiceRuntime
+from cellguard.service import ServiceRuntime, deadline_wait_s
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_distance.sources import HumanSourceTracker
 
@@ -76,6 +76,15 @@ class SeparationComputer:
 
     def set_robot(self, state: pb.RobotState | None, error: str = "") -> None:
         self.robot, self.robot_error = state, error
+
+    def next_expiry_ns(self) -> int:
+        """When the newest human pose or joint sample goes over its age limit (time_ns; 0 when
+        either is missing): the loop wakes then, so a lost input is reported at once."""
+        if self.human is None or self.robot is None:
+            return 0
+        s = self.settings
+        return min(self.human.header.stamp_ns + int(s.human_age_limit_s * 1e9),
+                   self.robot.joints_stamp_ns + int(s.robot_age_limit_s * 1e9))
 
     def inputs_problem(self, now: int) -> str:
         """Why no distance can be given now, or '' if the inputs are usable."""
@@ -149,8 +158,10 @@ def run(bus, settings: DistanceSettings) -> None:
         stamper = Stamper("distance")
         last_pub_ns = 0
         rt.set_state("WAITING", "no inputs yet")
+        handled_expiry_ns = 0
         while rt.running:
-            ready = inbox.wait(settings.timer_period_s)
+            expiry_ns = computer.next_expiry_ns()
+            ready = inbox.wait(deadline_wait_s(settings.timer_period_s, expiry_ns, handled_expiry_ns, now_ns()))
             trigger = TRIGGER.TIMER
             receive_ns = now_ns()
             if "robot_state" in ready:
@@ -177,8 +188,13 @@ def run(bus, settings: DistanceSettings) -> None:
                 pose, why = sources.fused(now)
                 computer.set_human(pose, why, receive_ns=computer.human_receive_ns)
             if trigger == TRIGGER.TIMER:
-                # Nothing new: only speak up when an input has gone stale.
-                if not computer.inputs_problem(now) or (now - last_pub_ns) * 1e-9 < settings.timer_period_s * 0.9:
+                # Nothing new: only speak up when an input has gone stale; at once when its
+                # age limit has just run out, else once per period while it lasts.
+                expired = bool(expiry_ns) and now >= expiry_ns and expiry_ns != handled_expiry_ns
+                if expired:
+                    handled_expiry_ns = expiry_ns
+                if not computer.inputs_problem(now) or (
+                        not expired and (now - last_pub_ns) * 1e-9 < settings.timer_period_s * 0.9):
                     continue
             msg = computer.compute(trigger, receive_ns)
             stamper.stamp(msg)

@@ -239,6 +239,21 @@ class Governor:
             return self._fault(cmd, None, now)
         return None
 
+    def next_expiry_ns(self) -> int:
+        """When the newest stored input goes over its age limit (what ``on_timer`` checks),
+        as a time_ns; 0 when there is nothing to expire. The service wakes then, so a lost
+        input stops the robot at its age limit, not up to one period later."""
+        s = self.settings
+        if self.last_sep_ns == 0:
+            return 0
+        out = self.last_sep_ns + int(s.separation_age_limit_s * 1e9)
+        if s.needs_robot_state and self.robot is not None:
+            out = min(out, self.robot.header.stamp_ns + int(s.robot_age_limit_s * 1e9))
+        if s.needs_human and self._humans:
+            newest = max(h.msg.header.stamp_ns for h in self._humans.values())
+            out = min(out, newest + int(s.human_age_limit_s * 1e9))
+        return out
+
     def on_missing(self, reason: str, now: int | None = None) -> pb.SpeedCommand:
         """No usable input (kept for callers of the first version)."""
         cmd = self._empty_cmd(pb.Separation.TIMER)

@@ -25,7 +25,7 @@ import sys
 
 from cellguard.config import parse_service_args
 from cellguard.messages import MessageError, Stamper, add_trace, decode_received, now_ns, seal_speed_command
-from cellguard.service import ServiceRuntime
+from cellguard.service import ServiceRuntime, deadline_wait_s
 from cellguard.streams import encoding_for
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_governor.governor import Governor, ResetOutcome
@@ -79,8 +79,10 @@ def run(bus, settings: GovernorSettings) -> None:
         last_pub_ns = 0
         rt.set_state(gov.state, gov.reason)
         try:
+            handled_expiry_ns = 0
             while rt.running:
-                ready = inbox.wait(settings.period_s)
+                expiry_ns = gov.next_expiry_ns()
+                ready = inbox.wait(deadline_wait_s(settings.period_s, expiry_ns, handled_expiry_ns, now_ns()))
                 now = now_ns()
                 cmds = []
                 for name in inputs:
@@ -109,7 +111,10 @@ def run(bus, settings: GovernorSettings) -> None:
                         upstream = msg.trace
                     if cmd is not None:
                         cmds.append((cmd, rec.receive_ns, upstream))
-                if not cmds and (now - last_pub_ns) * 1e-9 >= settings.period_s * 0.9:
+                expired = expiry_ns and now >= expiry_ns and expiry_ns != handled_expiry_ns
+                if not cmds and (expired or (now - last_pub_ns) * 1e-9 >= settings.period_s * 0.9):
+                    if expired:
+                        handled_expiry_ns = expiry_ns
                     cmd = gov.on_timer(now)
                     if cmd is not None:
                         cmds.append((cmd, now, ()))
