@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-import queue
+import threading
 import time
 from typing import NamedTuple
 
@@ -91,6 +91,27 @@ class Received(NamedTuple):
     encoding: str        # the sample's Zenoh encoding
 
 
+class Wake:
+    """A wake-up flag on one bare lock: ``set`` from any thread, ``wait`` in the loop."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._lock.acquire()             # held: nothing to wake up for
+
+    def set(self) -> None:
+        try:
+            self._lock.release()
+        except RuntimeError:             # already set
+            pass
+
+    def clear(self) -> None:
+        self._lock.acquire(blocking=False)
+
+    def wait(self, timeout_s: float) -> bool:
+        """True if set (and clears it), False after ``timeout_s``."""
+        return self._lock.acquire(timeout=timeout_s)
+
+
 class Inbox:
     """Latest-value inputs: each subscribed key keeps only its newest sample (a ring of depth 1).
 
@@ -101,12 +122,16 @@ class Inbox:
     """
 
     def __init__(self):
-        # The wake-up signal is a C-level queue of slot names (cheaper than a Condition);
-        # the data itself lives in the slots, so the ring depth stays 1 whatever the queue holds.
-        self._wake: queue.SimpleQueue = queue.SimpleQueue()
+        # The wake-up signal is a bare lock used as a binary semaphore: held = nothing new,
+        # released = wake up (cheaper than a Condition). The data itself lives in the slots, so
+        # the ring depth stays 1. Not queue.SimpleQueue: in CPython 3.11 its get(timeout) can
+        # block forever when a signal handler runs past the deadline (a negative remaining
+        # timeout is taken as "no timeout"), which hung services after SIGINT.
+        self._wake = Wake()
         self._slots: dict[str, tuple] = {}
         self._names: list[str] = []
         self._subscribers = []
+        self._inline = None
         self.received: dict[str, int] = {}
         self.dropped: dict[str, int] = {}
 
@@ -124,10 +149,28 @@ class Inbox:
                 dropped[_name] += 1
             slots[_name] = Received(sample.payload.to_bytes(), receive_ns, str(sample.key_expr), str(sample.encoding))
             received[_name] += 1
-            wake.put(_name)
+            inline = self._inline
+            if inline is not None and inline[1].acquire(blocking=False):
+                try:
+                    inline[0](self.ready())
+                except Exception as exc:   # the step's owner decides what a failure means
+                    inline[2](exc)
+                finally:
+                    inline[1].release()
+                return
+            wake.set()
 
         self._subscribers.append(session.declare_subscriber(key_expr, on_sample))
         return name
+
+    def run_inline(self, step, lock: threading.Lock, on_error) -> None:
+        """Handle samples in the Zenoh callback thread itself: when one arrives and ``lock``
+        is free, ``step(ready_names)`` runs right there (no wake-up of the service loop, which
+        costs 0.1-0.3 ms on a busy 2-core machine); when the lock is held (the loop is busy
+        with a timer step, or another callback), the sample waits in its slot and wakes the
+        loop as usual, so nothing is lost and the ring stays depth 1. The loop must call
+        ``step`` under the same lock. An exception from ``step`` goes to ``on_error(exc)``."""
+        self._inline = (step, lock, on_error)
 
     def ready(self) -> list[str]:
         slots = self._slots
@@ -136,24 +179,22 @@ class Inbox:
     def wait(self, timeout_s: float) -> list[str]:
         """Block until some slot holds a new sample or the timeout passes; names of full slots."""
         ready = self.ready()
-        if not ready:
-            try:
-                self._wake.get(timeout=max(0.0, timeout_s))
-            except queue.Empty:
-                return []
-            ready = self.ready()
-        while True:  # drop stale wake-up tokens; the slots are the truth
-            try:
-                self._wake.get_nowait()
-            except queue.Empty:
-                break
-        return ready or self.ready()
+        if ready:
+            self._wake.clear()           # a pending wake-up is stale: the slots are the truth
+            return ready
+        if not self._wake.wait(max(0.0, timeout_s)):
+            return []
+        return self.ready()
 
     def take(self, name: str):
         """The newest sample of a slot (a ``Received``), or None; empties it."""
         return self._slots.pop(name, None)  # one atomic step: a sample arriving now is kept
 
     def close(self) -> None:
+        inline, self._inline = self._inline, None   # no new inline steps from here on
+        if inline is not None:
+            with inline[1]:                          # and the one in progress has finished
+                pass
         for s in self._subscribers:
             try:
                 s.undeclare()

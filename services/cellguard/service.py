@@ -153,6 +153,7 @@ class ServiceRuntime:
         self._publishers: list[Publisher] = []
         self._inboxes: list[Inbox] = []
         self._undeclare = []
+        self.failed: BaseException | None = None
 
     # ---- lifecycle ----
     def __enter__(self):
@@ -190,14 +191,14 @@ class ServiceRuntime:
         watchdog.daemon = True
         watchdog.start()
         self._stop.set()
+        for inbox in self._inboxes:    # first: no input is handled after the final health
+            inbox.close()
         self._health_wake.set()
         self._health_thread.join(timeout=2)
         try:
             self._publish_health(final=True)
         except Exception:
             pass
-        for inbox in self._inboxes:
-            inbox.close()
         for p in self._publishers:
             try:
                 p.undeclare()
@@ -213,6 +214,9 @@ class ServiceRuntime:
             os.close(self._cpu_latency_fd)   # ends the PM QoS request
         faulthandler.cancel_dump_traceback_later()
         self.log.info("stopped")
+        if self.failed is not None and exc[0] is None:
+            watchdog.cancel()
+            raise SystemExit(1)
         return False
 
     def _force_exit(self) -> None:
@@ -224,6 +228,15 @@ class ServiceRuntime:
     @property
     def running(self) -> bool:
         return not self._stop.is_set()
+
+    def fail(self, exc: BaseException) -> None:
+        """An unexpected error where it cannot propagate (a Zenoh callback): log it with its
+        stack, count it, and stop the service (it exits 1; its outputs go stale, which
+        downstream treats as stop)."""
+        self.failed = exc
+        self.log.error("internal error, stopping: %s: %s", type(exc).__name__, exc, exc_info=exc)
+        self.error("internal", f"{self.service}: {type(exc).__name__}: {exc}")
+        self._stop.set()
 
     def stop(self) -> None:
         self._stop.set()

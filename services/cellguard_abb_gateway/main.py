@@ -19,14 +19,14 @@ arrives within ``valid_for_ms``.
 
 from __future__ import annotations
 
-import queue
+import collections
 import sys
 import threading
 import time
 from dataclasses import dataclass
 
 from cellguard import wire
-from cellguard.bus import Received
+from cellguard.bus import Received, Wake
 from cellguard.config import ConfigError, parse_service_args
 from cellguard.messages import MessageError, Stamper, add_trace, check_speed_command, decode_received, now_ns
 from cellguard.service import EXPIRY_SLACK_S, ServiceRuntime
@@ -237,7 +237,8 @@ class SpeedWriter:
     def __init__(self, rt, link: ControllerLink, gate: CommandGate, settings: GatewaySettings):
         self.rt, self.link, self.gate, self.settings = rt, link, gate, settings
         self._lock = threading.Lock()
-        self._records: queue.SimpleQueue = queue.SimpleQueue()
+        self._records: collections.deque = collections.deque()   # appended under the lock
+        self._records_wake = Wake()
         self.last_cmd: pb.SpeedCommand | None = None
         self.last_cmd_mono = 0.0
         self.last_write_mono = 0.0
@@ -288,17 +289,13 @@ class SpeedWriter:
 
     def publish_records(self, pub, stamper: Stamper, timeout_s: float) -> None:
         """Publish queued actuation records, waiting up to ``timeout_s`` for the first."""
-        try:
-            act = self._records.get(timeout=timeout_s) if timeout_s > 0 else self._records.get_nowait()
-        except queue.Empty:
-            return
-        while True:
+        if not self._records:
+            self._records_wake.wait(timeout_s)
+        self._records_wake.clear()
+        while self._records:
+            act = self._records.popleft()
             stamper.stamp(act)
             pub.put(act)
-            try:
-                act = self._records.get_nowait()
-            except queue.Empty:
-                return
 
     # ---- under the lock
     def _write(self, fresh: pb.SpeedCommand | None, reason: str, receive_ns: int) -> None:
@@ -331,7 +328,8 @@ class SpeedWriter:
             act.trigger = cmd.trigger
         if act.fresh:
             add_trace(act, "gateway", receive_ns, actuated_ns, upstream=cmd.trace)
-        self._records.put(act)
+        self._records.append(act)
+        self._records_wake.set()
         self.rt.count("frames_written")
 
 

@@ -16,6 +16,7 @@ stop. While an input stays missing or stale, the invalid separation is repeated 
 from __future__ import annotations
 
 import sys
+import threading
 import time
 from dataclasses import dataclass
 
@@ -157,32 +158,37 @@ def run(bus, settings: DistanceSettings) -> None:
         sources = HumanSourceTracker(LiveSet(rt.session, bus, "mocap"), rt, age_limit_s=settings.human_age_limit_s)
         stamper = Stamper("distance")
         last_pub_ns = 0
-        rt.set_state("WAITING", "no inputs yet")
         handled_expiry_ns = 0
-        while rt.running:
-            expiry_ns = computer.next_expiry_ns()
-            ready = inbox.wait(deadline_wait_s(settings.timer_period_s, expiry_ns, handled_expiry_ns, now_ns()))
+        rt.set_state("WAITING", "no inputs yet")
+
+        def step(ready: list[str]) -> None:
+            """One pass: take what is new, publish a separation (or, with nothing new, an invalid
+            one when an input has gone stale). Runs under ``lock``: in the Zenoh callback thread
+            when a sample arrives, or in the loop below on its timer."""
+            nonlocal last_pub_ns, handled_expiry_ns
             trigger = TRIGGER.TIMER
             receive_ns = now_ns()
             if "robot_state" in ready:
                 rec = inbox.take("robot_state")
-                receive_ns = rec.receive_ns
-                try:
-                    computer.set_robot(decode_received("robot_state", rec))
-                except MessageError as exc:
-                    rt.error("malformed_robot_state", str(exc))
-                    computer.set_robot(None, str(exc))
-                trigger = TRIGGER.ROBOT
+                if rec is not None:
+                    receive_ns = rec.receive_ns
+                    try:
+                        computer.set_robot(decode_received("robot_state", rec))
+                    except MessageError as exc:
+                        rt.error("malformed_robot_state", str(exc))
+                        computer.set_robot(None, str(exc))
+                    trigger = TRIGGER.ROBOT
             if "human" in ready:
                 rec = inbox.take("human")
-                receive_ns = rec.receive_ns
-                try:
-                    pose, why = sources.on_pose(decode_received("human", rec), receive_ns, now_ns())
-                    computer.set_human(pose, why, receive_ns=receive_ns)
-                except MessageError as exc:
-                    rt.error("malformed_human", str(exc))
-                    computer.set_human(None, str(exc))
-                trigger = TRIGGER.HUMAN
+                if rec is not None:
+                    receive_ns = rec.receive_ns
+                    try:
+                        pose, why = sources.on_pose(decode_received("human", rec), receive_ns, now_ns())
+                        computer.set_human(pose, why, receive_ns=receive_ns)
+                    except MessageError as exc:
+                        rt.error("malformed_human", str(exc))
+                        computer.set_human(None, str(exc))
+                    trigger = TRIGGER.HUMAN
             now = now_ns()
             if sources.poll():                      # a source joined or left
                 pose, why = sources.fused(now)
@@ -190,12 +196,13 @@ def run(bus, settings: DistanceSettings) -> None:
             if trigger == TRIGGER.TIMER:
                 # Nothing new: only speak up when an input has gone stale; at once when its
                 # age limit has just run out, else once per period while it lasts.
+                expiry_ns = computer.next_expiry_ns()
                 expired = bool(expiry_ns) and now >= expiry_ns and expiry_ns != handled_expiry_ns
                 if expired:
                     handled_expiry_ns = expiry_ns
                 if not computer.inputs_problem(now) or (
                         not expired and (now - last_pub_ns) * 1e-9 < settings.timer_period_s * 0.9):
-                    continue
+                    return
             msg = computer.compute(trigger, receive_ns)
             stamper.stamp(msg)
             pub.put(msg)
@@ -208,6 +215,14 @@ def run(bus, settings: DistanceSettings) -> None:
                 rt.set_state("INVALID", msg.error)
                 if msg.error.startswith("invalid input"):
                     rt.error("invalid_inputs", f"distance: {msg.error}")
+
+        lock = threading.Lock()
+        inbox.run_inline(step, lock, rt.fail)
+        while rt.running:
+            expiry_ns = computer.next_expiry_ns()
+            ready = inbox.wait(deadline_wait_s(settings.timer_period_s, expiry_ns, handled_expiry_ns, now_ns()))
+            with lock:
+                step(ready)
 
 
 def main(argv=None) -> int:

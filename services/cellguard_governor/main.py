@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import queue
 import sys
+import threading
 
 from cellguard.config import parse_service_args
 from cellguard.messages import MessageError, Stamper, add_trace, decode_received, now_ns, seal_speed_command
@@ -78,72 +79,84 @@ def run(bus, settings: GovernorSettings) -> None:
         stamper = Stamper("governor")
         last_pub_ns = 0
         rt.set_state(gov.state, gov.reason)
+        handled_expiry_ns = 0
+
+        def step(ready: list[str]) -> None:
+            """One pass: decide on what is new (or on the timer: stop when an input is missing
+            or stale), answer reset queries, publish. Runs under ``lock``: in the Zenoh
+            callback thread when a sample arrives, or in the loop below on its timer."""
+            nonlocal last_pub_ns, handled_expiry_ns
+            expiry_ns = gov.next_expiry_ns()
+            now = now_ns()
+            cmds = []
+            for name in inputs:
+                if name not in ready:
+                    continue
+                rec = inbox.take(name)
+                if rec is None:
+                    continue
+                # An input taken now may have arrived after ``now`` was read (a slow first
+                # cycle): judge it at its own arrival or later, never before its stamp.
+                now = max(now, rec.receive_ns)
+                try:
+                    msg = decode_received(name, rec)
+                except MessageError as exc:
+                    rt.error(f"malformed_{name.replace('/', '_')}", str(exc))
+                    cmds.append((gov.on_malformed(name, str(exc), now), rec.receive_ns, ()))
+                    continue
+                if name == "robot_state":
+                    cmd = gov.on_robot_state(msg, now)
+                    upstream = msg.trace
+                elif name == "human":
+                    cmd = gov.on_human(msg, now)
+                    upstream = msg.trace
+                else:
+                    cmd = gov.on_separation(msg, now)
+                    upstream = msg.trace
+                if cmd is not None:
+                    cmds.append((cmd, rec.receive_ns, upstream))
+            expired = expiry_ns and now >= expiry_ns and expiry_ns != handled_expiry_ns
+            if not cmds and (expired or (now - last_pub_ns) * 1e-9 >= settings.period_s * 0.9):
+                if expired:
+                    handled_expiry_ns = expiry_ns
+                cmd = gov.on_timer(now)
+                if cmd is not None:
+                    cmds.append((cmd, now, ()))
+            while True:
+                try:
+                    query = resets.get_nowait()
+                except queue.Empty:
+                    break
+                outcome = gov.request_reset(now_ns())
+                rt.log.info("operator reset %s: %s", "accepted" if outcome.accepted else "refused", outcome.reason)
+                rt.count("resets_accepted" if outcome.accepted else "resets_refused")
+                try:
+                    query.reply(reset_key, reset_reply(outcome, reply_stamper).SerializeToString(),
+                                encoding=reset_encoding)
+                except Exception as exc:   # the querier went away
+                    rt.error("reset_reply_failed", f"governor/reset: {exc}")
+                del query
+            for cmd, receive_ns, upstream in cmds:
+                add_trace(cmd, "governor", receive_ns, upstream=upstream)
+                stamper.stamp(cmd)
+                seal_speed_command(cmd)
+                pub.put(cmd)
+                last_pub_ns = now
+                rt.count("commands")
+                if cmd.mode == pb.SpeedCommand.STOP:
+                    rt.count("stop_commands")
+            for k, v in gov.counters.items():
+                rt.counters[k] = v
+            rt.set_state(gov.state, gov.reason)
+
+        lock = threading.Lock()
+        inbox.run_inline(step, lock, rt.fail)
         try:
-            handled_expiry_ns = 0
             while rt.running:
                 expiry_ns = gov.next_expiry_ns()
                 ready = inbox.wait(deadline_wait_s(settings.period_s, expiry_ns, handled_expiry_ns, now_ns()))
-                now = now_ns()
-                cmds = []
-                for name in inputs:
-                    if name not in ready:
-                        continue
-                    rec = inbox.take(name)
-                    if rec is None:
-                        continue
-                    # An input taken now may have arrived after ``now`` was read (a slow first
-                    # cycle): judge it at its own arrival or later, never before its stamp.
-                    now = max(now, rec.receive_ns)
-                    try:
-                        msg = decode_received(name, rec)
-                    except MessageError as exc:
-                        rt.error(f"malformed_{name.replace('/', '_')}", str(exc))
-                        cmds.append((gov.on_malformed(name, str(exc), now), rec.receive_ns, ()))
-                        continue
-                    if name == "robot_state":
-                        cmd = gov.on_robot_state(msg, now)
-                        upstream = msg.trace
-                    elif name == "human":
-                        cmd = gov.on_human(msg, now)
-                        upstream = msg.trace
-                    else:
-                        cmd = gov.on_separation(msg, now)
-                        upstream = msg.trace
-                    if cmd is not None:
-                        cmds.append((cmd, rec.receive_ns, upstream))
-                expired = expiry_ns and now >= expiry_ns and expiry_ns != handled_expiry_ns
-                if not cmds and (expired or (now - last_pub_ns) * 1e-9 >= settings.period_s * 0.9):
-                    if expired:
-                        handled_expiry_ns = expiry_ns
-                    cmd = gov.on_timer(now)
-                    if cmd is not None:
-                        cmds.append((cmd, now, ()))
-                while True:
-                    try:
-                        query = resets.get_nowait()
-                    except queue.Empty:
-                        break
-                    outcome = gov.request_reset(now_ns())
-                    rt.log.info("operator reset %s: %s", "accepted" if outcome.accepted else "refused", outcome.reason)
-                    rt.count("resets_accepted" if outcome.accepted else "resets_refused")
-                    try:
-                        query.reply(reset_key, reset_reply(outcome, reply_stamper).SerializeToString(),
-                                    encoding=reset_encoding)
-                    except Exception as exc:   # the querier went away
-                        rt.error("reset_reply_failed", f"governor/reset: {exc}")
-                    del query
-                for cmd, receive_ns, upstream in cmds:
-                    add_trace(cmd, "governor", receive_ns, upstream=upstream)
-                    stamper.stamp(cmd)
-                    seal_speed_command(cmd)
-                    pub.put(cmd)
-                    last_pub_ns = now
-                    rt.count("commands")
-                    if cmd.mode == pb.SpeedCommand.STOP:
-                        rt.count("stop_commands")
-                for k, v in gov.counters.items():
-                    rt.counters[k] = v
-                rt.set_state(gov.state, gov.reason)
+                with lock:
+                    step(ready)
         finally:
             queryable.undeclare()
 
