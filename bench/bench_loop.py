@@ -33,11 +33,16 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def run_loop(out_dir: str, *, rate_hz: float, duration_s: float, rerun: bool = False) -> dict:
+# As root, the loop runs the way deploy/ recommends for a compute PC: SCHED_FIFO and a PM QoS
+# CPU latency request of 0 us (`tuned`); `untuned` is the same loop with neither, for comparison.
+TUNED_ARGS = ["--rt-priority", "10", "--cpu-latency-us", "0"] if os.geteuid() == 0 else []
+
+
+def run_loop(out_dir: str, *, rate_hz: float, duration_s: float, rerun: bool = False, extra=()) -> dict:
     os.makedirs(out_dir, exist_ok=True)
     cmd = [os.path.join(os.path.dirname(sys.executable), "cellguard"), "up", "--duration", str(duration_s),
            "--rate-hz", str(rate_hz), "--out", out_dir, "-l", f"tcp/127.0.0.1:{_free_port()}",
-           "--status-period-s", "10"]
+           "--status-period-s", "10", *extra]
     if not rerun:
         cmd.append("--no-rerun")
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s + 300)
@@ -100,11 +105,13 @@ def run(results_dir: str, *, samples: int = int(os.environ.get("CELLGUARD_BENCH_
 
     results: dict = {}
     extra: dict = {}
-    for rate in (500, 960):
-        name = f"cellguard_{rate}hz"
-        print(f"-- {name}: {samples} samples ({samples / rate:.0f} s)", flush=True)
-        out_dir = os.path.join(results_dir, f"loop_{rate}hz")
-        results[name] = run_loop(out_dir, rate_hz=rate, duration_s=samples / rate)
+    runs = [("cellguard_500hz", 500, TUNED_ARGS), ("cellguard_960hz", 960, TUNED_ARGS)]
+    if TUNED_ARGS:
+        runs.append(("cellguard_500hz_untuned", 500, []))
+    for name, rate, extra_args in runs:
+        print(f"-- {name}: {samples} samples ({samples / rate:.0f} s) {' '.join(extra_args)}", flush=True)
+        out_dir = os.path.join(results_dir, name.replace("cellguard_", "loop_"))
+        results[name] = run_loop(out_dir, rate_hz=rate, duration_s=samples / rate, extra=extra_args)
         extra[name] = {"hops_ms": {h: {k: v for k, v in s.items() if k in ("n", "mean", "p50", "p99", "p99_99", "max")}
                                    for h, s in results[name].get("hops_ms", {}).items()},
                        "backlog": backlog(out_dir, results[name])}
@@ -115,6 +122,7 @@ def run(results_dir: str, *, samples: int = int(os.environ.get("CELLGUARD_BENCH_
     lat = results["cellguard_500hz"]["latency_ms"]
     out = {
         "samples": samples,
+        "cellguard_args": {name: " ".join(a) or "(none)" for name, _, a in runs},
         "latency_ms": {k: r["latency_ms"] for k, r in results.items()},
         "details": extra,
         "targets_ms": TARGETS_MS,

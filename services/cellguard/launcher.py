@@ -14,6 +14,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -188,6 +189,20 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def direct_links(names) -> dict[str, str]:
+    """A loopback listen endpoint for each safety-loop service. Each is a Zenoh peer that
+    connects to the router and to every other one's endpoint (connects are retried until the
+    other is up), so samples go straight from stage to stage, one TCP hop instead of two
+    through the router (0.05 ms less per hop here); the recorder and the status line stay
+    clients of the router. Explicit endpoints, not gossip: gossip left links unconnected."""
+    out = {}
+    for name in names:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            out[name] = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    return out
+
+
 def up(argv=None) -> int:
     args = build_parser().parse_args(argv)
     controller = args.controller
@@ -199,9 +214,8 @@ def up(argv=None) -> int:
     out_dir = args.out or os.path.join("runs", time.strftime("%Y%m%d-%H%M%S"))
     os.makedirs(out_dir, exist_ok=True)
     bus = BusSettings(cell=args.cell, robot=robot_name, mode="router", listen=(args.listen,))
-    common = ["-m", "client", "-e", args.listen, "--cell", args.cell, "--robot", robot_name]
-    if args.config:
-        common += ["-c", args.config]
+    config_args = ["-c", args.config] if args.config else []
+    common = ["-m", "client", "-e", args.listen, "--cell", args.cell, "--robot", robot_name] + config_args
 
     stop_requested = threading.Event()
 
@@ -237,11 +251,19 @@ def up(argv=None) -> int:
                           else [] if args.config else ["--source", "sim"])
                 + (["--rate-hz", str(args.rate_hz)] if args.rate_hz else []),
             }
+            loop_links = direct_links(LOOP_SERVICES)
             for name in SERVICE_ORDER:
+                bus_args = common
+                if name in loop_links:
+                    bus_args = ["-m", "peer", "-e", args.listen, "-l", loop_links[name],
+                                "--cell", args.cell, "--robot", robot_name] + config_args
+                    for other, endpoint in loop_links.items():
+                        if other != name:
+                            bus_args += ["-e", endpoint]
                 rt = ["--rt-priority", str(args.rt_priority)] if args.rt_priority and name in LOOP_SERVICES else []
                 if args.cpu_latency_us >= 0 and name in LOOP_SERVICES:
                     rt += ["--cpu-latency-us", str(args.cpu_latency_us)]
-                cell.start(name, common + rt + per_service[name])
+                cell.start(name, bus_args + rt + per_service[name])
                 if name == "recorder":
                     _wait_for_health(status, cell, {"recorder"}, stop_requested, timeout_s=args.startup_timeout_s)
             _wait_for_health(status, cell, set(SERVICE_ORDER), stop_requested, timeout_s=args.startup_timeout_s)

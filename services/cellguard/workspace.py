@@ -76,6 +76,19 @@ AXIS_CACHE_SIZE = 512
 
 
 def _point3(value, field_name: str) -> np.ndarray:
+    # Fast path (every segment of every distance cycle): a tuple or list of three finite
+    # plain numbers. Everything else takes the checked path below.
+    x = None
+    if type(value) in (tuple, list) and len(value) == 3:
+        try:
+            x, y, z = float(value[0]), float(value[1]), float(value[2])
+        except (TypeError, ValueError):
+            x = None
+    if x is not None:
+        if math.isfinite(x) and math.isfinite(y) and math.isfinite(z):
+            arr = np.array((x, y, z))
+            arr.flags.writeable = False
+            return arr
     try:
         arr = np.array(value, dtype=float)
     except (TypeError, ValueError):
@@ -124,7 +137,7 @@ class HumanSegment:
         object.__setattr__(self, "radius_m", r)
         if self.shape not in HUMAN_SHAPES:
             raise InvalidInput(f"{prefix}.shape", f"got {self.shape!r}; valid: {', '.join(HUMAN_SHAPES)}")
-        length = float(np.linalg.norm(b - a))
+        length = math.dist(a, b)
         if length < MIN_SEGMENT_LENGTH_M:
             raise InvalidInput(
                 f"{prefix}.b", f"segment length {length:.3g} m is below {MIN_SEGMENT_LENGTH_M} m (a and b coincide)"
@@ -132,7 +145,7 @@ class HumanSegment:
 
     @property
     def length_m(self) -> float:
-        return float(np.linalg.norm(self.b - self.a))
+        return math.dist(self.a, self.b)
 
     @classmethod
     def from_dict(cls, d: Mapping, *, index: int = 0) -> "HumanSegment":

@@ -49,7 +49,7 @@ def human_segments(pose: pb.HumanPose):
     from cellguard.workspace import HumanSegment
 
     shapes = {pb.Segment.CAPSULE: "capsule", pb.Segment.CYLINDER: "cylinder"}
-    return [HumanSegment(name=s.name, a=np.array(vec3(s.a)), b=np.array(vec3(s.b)), radius_m=s.radius_m,
+    return [HumanSegment(name=s.name, a=vec3(s.a), b=vec3(s.b), radius_m=s.radius_m,
                          shape=shapes.get(s.shape, "capsule")) for s in pose.segments]
 
 
