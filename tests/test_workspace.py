@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from cellguard.geometry import InvalidInput, segment_segment_closest
 from cellguard.robot_model import Primitive, load_robot_model
-from cellguard.workspace import DistanceResult, HumanSegment, Workspace
+from cellguard.workspace import AXIS_LENGTH_STEP_M, DistanceResult, HumanSegment, Workspace
 
 REPO = Path(__file__).resolve().parent.parent
 REFERENCE = REPO.parent / "shared" / "reference" / "abb_irb120_support"
@@ -359,7 +359,11 @@ def test_broad_phase_never_changes_the_answer():
         segs = [_forearm(a, a + rng.normal(size=3) * 0.15), _forearm(a, a + rng.normal(size=3) * 0.1, 0.05, "hand")]
         fast = ws_cad.min_distance(q, segs)
         full = ws_cad.min_distance(q, segs, pairs=True)
-        assert fast.distance_m == pytest.approx(full.distance_m, abs=1e-12)
+        # Both are exact up to how the capsule axes go to fcl: one by one from the length
+        # cache (at most AXIS_LENGTH_STEP_M / 2 longer at each end: never farther), or all
+        # together at their exact length.
+        assert fast.distance_m == pytest.approx(full.distance_m, abs=AXIS_LENGTH_STEP_M)
+        assert full.distance_m <= fast.distance_m + 1e-12
         assert fast.n_exact_queries <= full.n_exact_queries
 
 

@@ -35,6 +35,7 @@ closed robot mesh (it would have to pass through the surface first) reads as pos
 
 from __future__ import annotations
 
+import heapq
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -297,6 +298,9 @@ class Workspace:
         self._deviation = np.array([p.deviation_m for p in model.primitives], dtype=float)
         self._deviation_list = self._deviation.tolist()
         self._request = fcl.DistanceRequest(enable_nearest_points=True, enable_signed_distance=True)
+        # Mesh vs axis: triangle-triangle distances, 0 on contact; the signed-distance machinery
+        # (penetration depth for shape pairs) only costs time there.
+        self._mesh_request = fcl.DistanceRequest(enable_nearest_points=True)
         self._axis_cache: dict[int, object] = {}  # length steps -> fcl.BVHModel, LRU order
 
     # ------------------------------------------------------------------ build helpers
@@ -407,40 +411,74 @@ class Workspace:
         if need.any():
             pi_idx, si_idx = np.nonzero(need)
             lb = self._lower_bounds(poses, pi_idx, si_idx, h_a, h_b, h_r)
-            order = np.argsort(lb, kind="stable").tolist()
             lb_list, pi_list, si_list = lb.tolist(), pi_idx.tolist(), si_idx.tolist()
+            # Pairs in increasing order of their lower bound (a heap: bounds can rise below).
+            heap = sorted(zip(lb_list, range(len(lb_list))))
+            pair_of = {(pi, si): k for k, (pi, si) in enumerate(zip(pi_list, si_list))}
+            done = [False] * len(lb_list)
             fcl = self._fcl
             bodies, deviation, request = self._fcl_bodies, self._deviation_list, self._request
             human_objs: dict[tuple[int, bool], object] = {}
             placed: set[int] = set()
-            for k in order:
-                if not pairs and lb_list[k] >= best_d:
+            capsule_segs = [i for i, sg in enumerate(segs) if sg.shape == "capsule"]
+            union = None     # every capsule axis in one fcl object (built on first use)
+            union_done: set[int] = set()
+            while heap:
+                bound, k = heapq.heappop(heap)
+                if done[k] or bound != lb_list[k]:
+                    continue                         # resolved, or superseded by a higher bound
+                if not pairs and bound >= best_d:
                     break
                 pi, si = pi_list[k], si_list[k]
                 body = bodies[pi]
                 seg = segs[si]
-                # Mesh vs capsule: distance from the mesh to the capsule's axis segment
-                # (a collinear triangle, exact triangle-triangle distance in fcl's
-                # BVH-BVH traversal) minus the radius. Much faster and more accurate
-                # than GJK against an fcl.Capsule. Everything else: fcl shape queries.
-                as_segment = body.is_mesh and seg.shape == "capsule"
-                key = (si, as_segment)
-                human = human_objs.get(key)
-                if human is None:
-                    human = human_objs[key] = self._axis_object(seg) if as_segment else self._human_object(seg)
                 if pi not in placed:
                     placed.add(pi)
                     pose = poses[body.link_index]
                     if not body.at_link_origin:
                         pose = pose @ body.link_from_geometry
                     body.obj.setTransform(fcl.Transform(pose[:3, :3], pose[:3, 3]))
+                # Mesh vs capsule: distance from the mesh to the capsule's axis segment
+                # (a collinear triangle, exact triangle-triangle distance in fcl's
+                # BVH-BVH traversal) minus the radius. Much faster and more accurate
+                # than GJK against an fcl.Capsule. Everything else: fcl shape queries.
+                as_segment = body.is_mesh and seg.shape == "capsule"
                 res = fcl.DistanceResult()
-                raw = fcl.distance(body.obj, human, request, res)
+                if as_segment and len(capsule_segs) > 1 and not pairs and pi not in union_done:
+                    union_done.add(pi)       # once per body; its other pairs go one by one
+                    # All axes at once: the nearest one (j) gets its exact distance; for
+                    # every other axis i the union distance is a lower bound of its own, so
+                    # its pair's bound rises to (union - r_i) and it is looked at again only
+                    # if that can still beat the best (never when r_i <= r_j).
+                    if union is None:
+                        union = self._axes_object(segs, capsule_segs)
+                    raw_axis = fcl.distance(body.obj, union, self._mesh_request, res)
+                    # The axis holding the nearest point (found from the point itself, not
+                    # from fcl's primitive index).
+                    si = min(capsule_segs, key=lambda i: _point_axis_distance(res.nearest_points[1], segs[i]))
+                    seg = segs[si]
+                    done[pair_of[(pi, si)]] = True   # resolved exactly (the popped pair may not be)
+                    for i in capsule_segs:
+                        ki = pair_of.get((pi, i))
+                        if ki is not None and not done[ki]:
+                            raised = raw_axis - segs[i].radius_m - FCL_TOLERANCE_M - deviation[pi]
+                            if raised > lb_list[ki]:
+                                lb_list[ki] = raised
+                                heapq.heappush(heap, (raised, ki))
+                    if not done[k]:                  # popped but not the nearest axis: back in
+                        heapq.heappush(heap, (lb_list[k], k))
+                else:
+                    done[k] = True
+                    key = (si, as_segment)
+                    human = human_objs.get(key)
+                    if human is None:
+                        human = human_objs[key] = self._axis_object(seg) if as_segment else self._human_object(seg)
+                    raw_axis = fcl.distance(body.obj, human, self._mesh_request if as_segment else request, res)
                 n_queries += 1
                 rp, hp = res.nearest_points
+                raw = raw_axis
                 if as_segment:
-                    raw_axis = raw
-                    raw = raw - seg.radius_m
+                    raw = raw_axis - seg.radius_m
                     if raw_axis > 1e-12:
                         hp = hp + (rp - hp) * (seg.radius_m / raw_axis)
                 d = raw - FCL_TOLERANCE_M - deviation[pi] if raw > 0.0 else -1.0
@@ -506,6 +544,23 @@ class Workspace:
         per_prim = np.maximum(per_prim, whole)
         return per_prim[pi_idx, si_idx] - self._deviation[pi_idx]
 
+    def _axes_object(self, segs: Sequence[HumanSegment], indices: Sequence[int]):
+        """The axes of ``segs[indices]`` as one fcl object in the base frame: triangle t is
+        the collinear triangle (a, midpoint, b) of ``segs[indices[t]]``."""
+        fcl = self._fcl
+        verts = np.empty((3 * len(indices), 3))
+        for t, i in enumerate(indices):
+            a, b = segs[i].a, segs[i].b
+            verts[3 * t] = a
+            verts[3 * t + 1] = 0.5 * (a + b)
+            verts[3 * t + 2] = b
+        tris = np.arange(3 * len(indices), dtype=np.int32).reshape(-1, 3)
+        bvh = fcl.BVHModel()
+        bvh.beginModel(len(verts), len(tris))
+        bvh.addSubModel(verts, tris)
+        bvh.endModel()
+        return fcl.CollisionObject(bvh, fcl.Transform())
+
     def _axis_object(self, seg: HumanSegment):
         """The capsule's axis as an fcl object placed in the base frame (see
         ``AXIS_LENGTH_STEP_M``): a canonical collinear triangle from the cache, moved by a
@@ -537,6 +592,16 @@ class Workspace:
 
 
 _ONE_TRIANGLE = np.array([[0, 1, 2]], dtype=np.int32)
+
+
+def _point_axis_distance(p, seg: HumanSegment) -> float:
+    """Distance (m) from point p to the segment's axis a-b."""
+    ax, ay, az = seg.a
+    dx, dy, dz = seg.b[0] - ax, seg.b[1] - ay, seg.b[2] - az
+    px, py, pz = p[0] - ax, p[1] - ay, p[2] - az
+    t = (px * dx + py * dy + pz * dz) / (dx * dx + dy * dy + dz * dz)
+    t = 0.0 if t < 0.0 else 1.0 if t > 1.0 else t
+    return math.sqrt((px - t * dx) ** 2 + (py - t * dy) ** 2 + (pz - t * dz) ** 2)
 
 
 def _capsule_points(a1, b1, r1, a2, b2, r2) -> tuple[np.ndarray, np.ndarray]:
