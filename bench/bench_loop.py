@@ -1,7 +1,8 @@
 """The whole loop, every service its own process: sensing-to-actuation latency, and the
 paper's architecture (the same stages relaying over plain TCP, Nagle off and on) in the same run.
 
-- cellguard at 500 Hz and at 960 Hz (the PhaseSpace top rate): ``cellguard up`` (emulated
+- cellguard at 500 Hz and at 960 Hz (the PhaseSpace top rate), as root with SCHED_FIFO and a
+  PM QoS CPU latency request of 0 us, and at 500 Hz once more without them: ``cellguard up`` (emulated
   controller, simulated person) for ``samples / rate`` seconds; the report is computed from
   its own recording. At 960 Hz it also checks for a growing backlog: the latency's median
   in the last tenth of the run against the first tenth, and the share of human samples that
