@@ -3,7 +3,7 @@
 import math
 
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import example, given, settings, strategies as st
 
 from cellguard.iso15066 import IsoConfigError, IsoParams, breakdown, iso13855_separation_m, iso_override, \
     protective_separation_m
@@ -76,6 +76,9 @@ def test_params_refused():
 @given(d=st.floats(0, 6), v_meas=st.floats(0, 3), inflight=st.floats(0, 1), vh=st.one_of(st.none(), st.floats(0, 3)),
        covered=st.booleans(), t_r=st.floats(0.0, 1.0), t_s=st.floats(0.0, 1.0), s_s=st.floats(0.0, 1.0),
        v_full=st.floats(0.1, 3.0))
+# v_full * (v / v_full) rounded above v here: S_p exceeded d by 3e-17 m (found by CI)
+@example(d=0.1875, v_meas=0.0, inflight=0.0, vh=0.0, covered=False, t_r=0.25, t_s=0.0, s_s=0.458984375,
+         v_full=2.453125)
 def test_override_is_admissible_and_largest(d, v_meas, inflight, vh, covered, t_r, t_s, s_s, v_full):
     p = IsoParams(reaction_time_s=t_r, stop_time_s=t_s, stop_distance_m=s_s, robot_speed_full_mps=v_full)
     frac, sp = iso_override(d, p, robot_speed_measured_mps=v_meas, inflight_fraction=inflight, human_speed_mps=vh,

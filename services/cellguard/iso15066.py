@@ -249,10 +249,11 @@ def iso_override(separation_m: float, p: IsoParams, *, robot_speed_measured_mps:
     a, b = _linear_coefficients(k, p, covered, v_meas)
     v = min(v_full, max(floor_v, (separation_m - a) / b))
     step = max(1e-12, 1e-9 * v_full)
-    for _ in range(60):                       # guard against rounding: never above the law
-        sp_v = _sp_rule(v, vh, p, covered, v_meas)
+    for _ in range(60):                       # guard against rounding: never above the law,
+        frac = v / v_full                     # checked at the speed the fraction itself gives
+        sp_v = _sp_rule(max(floor_v, v_full * frac), vh, p, covered, v_meas)
         if sp_v <= separation_m:
-            return v / v_full, sp_v
+            return frac, sp_v
         v = max(floor_v, v - step)
         step *= 2.0
     return floor_v / v_full, sp_floor
