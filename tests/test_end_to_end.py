@@ -66,6 +66,17 @@ def test_up_prints_the_latency_table_and_writes_files(run_dir):
         assert (out / name).stat().st_size > 0, name
 
 
+def test_loop_services_are_linked_peers_and_the_recorder_a_client(run_dir):
+    """The safety loop's stages talk over direct peer links (one hop each); the recorder is a
+    client of the router. Their logs say how they joined."""
+    out, _, _ = run_dir
+    for name in ("mocap", "joints", "distance", "governor", "abb-gateway"):
+        assert "mode peer)" in (out / f"{name}.log").read_text(), name
+    assert "mode client)" in (out / "recorder.log").read_text()
+    gw = json.loads((out / "report.json").read_text())["final_counters"]["abb-gateway"]
+    assert gw.get("refused_commands", 0) == 0, "a command arrived twice or out of order (two paths?)"
+
+
 def test_recording_holds_every_stream_with_embedded_schemas(run_dir):
     _, _, records = run_dir
     topics = {r["topic"] for r in records if "topic" in r}
