@@ -102,14 +102,25 @@ def apply_rt_priority(priority: int, log: logging.Logger) -> bool:
 EXPIRY_SLACK_S = 1e-4
 
 
-def deadline_wait_s(period_s: float, expiry_ns: int, handled_expiry_ns: int, now_ns: int) -> float:
-    """How long a service loop may sleep: one period, or less when an input's age limit runs
-    out sooner (``expiry_ns``, a time_ns; 0 = none). A deadline already acted on
-    (``handled_expiry_ns``) does not shorten the wait again. This is what makes a lost input
-    stop the robot at its age limit rather than up to one period later."""
-    if expiry_ns and expiry_ns != handled_expiry_ns:
-        return max(0.0, min(period_s, (expiry_ns - now_ns) * 1e-9 + EXPIRY_SLACK_S))
-    return period_s
+class InputExpiry:
+    """When the newest input goes over its age limit, as a service loop sees it: how long it
+    may sleep (one period, or less when the limit runs out sooner), and whether that deadline
+    has just passed and not yet been acted on. This is what makes a lost input stop the
+    robot at its age limit rather than up to one period later. Deadlines are time_ns; 0 = none."""
+
+    def __init__(self) -> None:
+        self.handled_ns = 0
+
+    def wait_s(self, period_s: float, expiry_ns: int, now_ns: int) -> float:
+        if expiry_ns and expiry_ns != self.handled_ns:
+            return max(0.0, min(period_s, (expiry_ns - now_ns) * 1e-9 + EXPIRY_SLACK_S))
+        return period_s
+
+    def due(self, expiry_ns: int, now_ns: int) -> bool:
+        return bool(expiry_ns) and now_ns >= expiry_ns and expiry_ns != self.handled_ns
+
+    def handled(self, expiry_ns: int) -> None:
+        self.handled_ns = expiry_ns
 
 
 CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"

@@ -314,11 +314,7 @@ class Workspace:
             return fcl.Cylinder(prim.radius_m, prim.length_m)
         if prim.kind == "box":
             return fcl.Box(*[float(s) for s in prim.size_m])
-        bvh = fcl.BVHModel()
-        bvh.beginModel(len(prim.vertices_m), len(prim.faces))
-        bvh.addSubModel(np.asarray(prim.vertices_m, dtype=float), np.asarray(prim.faces, dtype=np.int32))
-        bvh.endModel()
-        return bvh
+        return _bvh(fcl, prim.vertices_m, prim.faces)
 
     # ------------------------------------------------------------------ validation
     def validate_q(self, q_rad) -> np.ndarray:
@@ -555,11 +551,7 @@ class Workspace:
             verts[3 * t + 1] = 0.5 * (a + b)
             verts[3 * t + 2] = b
         tris = np.arange(3 * len(indices), dtype=np.int32).reshape(-1, 3)
-        bvh = fcl.BVHModel()
-        bvh.beginModel(len(verts), len(tris))
-        bvh.addSubModel(verts, tris)
-        bvh.endModel()
-        return fcl.CollisionObject(bvh, fcl.Transform())
+        return fcl.CollisionObject(_bvh(fcl, verts, tris), fcl.Transform())
 
     def _axis_object(self, seg: HumanSegment):
         """The capsule's axis as an fcl object placed in the base frame (see
@@ -570,10 +562,7 @@ class Workspace:
         geom = self._axis_cache.pop(steps, None)
         if geom is None:
             half = 0.5 * steps * AXIS_LENGTH_STEP_M
-            geom = fcl.BVHModel()
-            geom.beginModel(3, 1)
-            geom.addSubModel(np.array([[0.0, 0.0, -half], [0.0, 0.0, 0.0], [0.0, 0.0, half]]), _ONE_TRIANGLE)
-            geom.endModel()
+            geom = _bvh(fcl, [[0.0, 0.0, -half], [0.0, 0.0, 0.0], [0.0, 0.0, half]], _ONE_TRIANGLE)
             if len(self._axis_cache) >= AXIS_CACHE_SIZE:
                 self._axis_cache.pop(next(iter(self._axis_cache)))
         self._axis_cache[steps] = geom  # most recently used last
@@ -592,6 +581,17 @@ class Workspace:
 
 
 _ONE_TRIANGLE = np.array([[0, 1, 2]], dtype=np.int32)
+
+
+def _bvh(fcl, vertices, faces):
+    """An fcl BVH model of triangles (vertices (n, 3) metres, faces (m, 3) indices)."""
+    vertices = np.asarray(vertices, dtype=float)
+    faces = np.asarray(faces, dtype=np.int32)
+    bvh = fcl.BVHModel()
+    bvh.beginModel(len(vertices), len(faces))
+    bvh.addSubModel(vertices, faces)
+    bvh.endModel()
+    return bvh
 
 
 def _point_axis_distance(p, seg: HumanSegment) -> float:

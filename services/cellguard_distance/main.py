@@ -25,7 +25,7 @@ import numpy as np
 from cellguard.config import ConfigError, parse_service_args
 from cellguard.liveliness import LiveSet
 from cellguard.messages import MessageError, Stamper, add_trace, decode_received, now_ns, set_vec3, vec3
-from cellguard.service import ServiceRuntime, deadline_wait_s
+from cellguard.service import InputExpiry, ServiceRuntime
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_distance.sources import HumanSourceTracker
 
@@ -158,14 +158,14 @@ def run(bus, settings: DistanceSettings) -> None:
         sources = HumanSourceTracker(LiveSet(rt.session, bus, "mocap"), rt, age_limit_s=settings.human_age_limit_s)
         stamper = Stamper("distance")
         last_pub_ns = 0
-        handled_expiry_ns = 0
+        expiry = InputExpiry()
         rt.set_state("WAITING", "no inputs yet")
 
         def step(ready: list[str]) -> None:
             """One pass: take what is new, publish a separation (or, with nothing new, an invalid
             one when an input has gone stale). Runs under ``lock``: in the Zenoh callback thread
             when a sample arrives, or in the loop below on its timer."""
-            nonlocal last_pub_ns, handled_expiry_ns
+            nonlocal last_pub_ns
             trigger = TRIGGER.TIMER
             receive_ns = now_ns()
             if "robot_state" in ready:
@@ -197,9 +197,9 @@ def run(bus, settings: DistanceSettings) -> None:
                 # Nothing new: only speak up when an input has gone stale; at once when its
                 # age limit has just run out, else once per period while it lasts.
                 expiry_ns = computer.next_expiry_ns()
-                expired = bool(expiry_ns) and now >= expiry_ns and expiry_ns != handled_expiry_ns
+                expired = expiry.due(expiry_ns, now)
                 if expired:
-                    handled_expiry_ns = expiry_ns
+                    expiry.handled(expiry_ns)
                 if not computer.inputs_problem(now) or (
                         not expired and (now - last_pub_ns) * 1e-9 < settings.timer_period_s * 0.9):
                     return
@@ -219,8 +219,7 @@ def run(bus, settings: DistanceSettings) -> None:
         lock = threading.Lock()
         inbox.run_inline(step, lock, rt.fail)
         while rt.running:
-            expiry_ns = computer.next_expiry_ns()
-            ready = inbox.wait(deadline_wait_s(settings.timer_period_s, expiry_ns, handled_expiry_ns, now_ns()))
+            ready = inbox.wait(expiry.wait_s(settings.timer_period_s, computer.next_expiry_ns(), now_ns()))
             with lock:
                 step(ready)
 

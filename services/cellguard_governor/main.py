@@ -26,7 +26,7 @@ import threading
 
 from cellguard.config import parse_service_args
 from cellguard.messages import MessageError, Stamper, add_trace, decode_received, now_ns, seal_speed_command
-from cellguard.service import ServiceRuntime, deadline_wait_s
+from cellguard.service import InputExpiry, ServiceRuntime
 from cellguard.streams import encoding_for
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_governor.governor import Governor, ResetOutcome
@@ -79,13 +79,13 @@ def run(bus, settings: GovernorSettings) -> None:
         stamper = Stamper("governor")
         last_pub_ns = 0
         rt.set_state(gov.state, gov.reason)
-        handled_expiry_ns = 0
+        expiry = InputExpiry()
 
         def step(ready: list[str]) -> None:
             """One pass: decide on what is new (or on the timer: stop when an input is missing
             or stale), answer reset queries, publish. Runs under ``lock``: in the Zenoh
             callback thread when a sample arrives, or in the loop below on its timer."""
-            nonlocal last_pub_ns, handled_expiry_ns
+            nonlocal last_pub_ns
             expiry_ns = gov.next_expiry_ns()
             now = now_ns()
             cmds = []
@@ -115,10 +115,10 @@ def run(bus, settings: GovernorSettings) -> None:
                     upstream = msg.trace
                 if cmd is not None:
                     cmds.append((cmd, rec.receive_ns, upstream))
-            expired = expiry_ns and now >= expiry_ns and expiry_ns != handled_expiry_ns
+            expired = expiry.due(expiry_ns, now)
             if not cmds and (expired or (now - last_pub_ns) * 1e-9 >= settings.period_s * 0.9):
                 if expired:
-                    handled_expiry_ns = expiry_ns
+                    expiry.handled(expiry_ns)
                 cmd = gov.on_timer(now)
                 if cmd is not None:
                     cmds.append((cmd, now, ()))
@@ -153,8 +153,7 @@ def run(bus, settings: GovernorSettings) -> None:
         inbox.run_inline(step, lock, rt.fail)
         try:
             while rt.running:
-                expiry_ns = gov.next_expiry_ns()
-                ready = inbox.wait(deadline_wait_s(settings.period_s, expiry_ns, handled_expiry_ns, now_ns()))
+                ready = inbox.wait(expiry.wait_s(settings.period_s, gov.next_expiry_ns(), now_ns()))
                 with lock:
                     step(ready)
         finally:
