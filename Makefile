@@ -17,6 +17,7 @@ setup: $(BIN)/python
 	$(MAKE) proto
 	$(BIN)/python -m cellguard.warmup
 	sh deploy/prometheus/install.sh
+	sh deploy/install_apt.sh ethtool ethtool
 	bash deploy/install_zenohd.sh
 	@echo "setup done: .venv ready (make run | make test | make bench)"
 

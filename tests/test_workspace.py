@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from cellguard.geometry import InvalidInput, segment_segment_closest
 from cellguard.robot_model import Primitive, load_robot_model
-from cellguard.workspace import AXIS_LENGTH_STEP_M, DistanceResult, HumanSegment, Workspace
+from cellguard.workspace import FCL_TOLERANCE_M, DistanceResult, HumanSegment, Workspace
 
 REPO = Path(__file__).resolve().parent.parent
 REFERENCE = REPO.parent / "shared" / "reference" / "abb_irb120_support"
@@ -359,19 +359,19 @@ def test_broad_phase_never_changes_the_answer():
         segs = [_forearm(a, a + rng.normal(size=3) * 0.15), _forearm(a, a + rng.normal(size=3) * 0.1, 0.05, "hand")]
         fast = ws_cad.min_distance(q, segs)
         full = ws_cad.min_distance(q, segs, pairs=True)
-        # Both are exact up to how the capsule axes go to fcl: one by one from the length
-        # cache (at most AXIS_LENGTH_STEP_M / 2 longer at each end: never farther), or all
-        # together at their exact length.
-        assert fast.distance_m == pytest.approx(full.distance_m, abs=AXIS_LENGTH_STEP_M)
-        assert full.distance_m <= fast.distance_m + 1e-12
+        # both exact: the culled best-first walk over all pairs and every pair on its own
+        assert fast.distance_m == pytest.approx(full.distance_m, abs=1e-12)
+        # (the segments share an end point, so the nearest pair may tie: check the points)
+        if not fast.penetrating:
+            gap = np.linalg.norm(np.asarray(fast.robot_point) - fast.human_point)
+            assert gap == pytest.approx(fast.distance_m, abs=2 * FCL_TOLERANCE_M)
         assert fast.n_exact_queries <= full.n_exact_queries
 
 
-def test_cached_capsule_axis_is_never_farther_than_the_real_one(tmp_path):
-    """Human axes against meshes use cached canonical axes, at most AXIS_LENGTH_STEP_M/2
-    longer at each end: end-on, the distance may be that much smaller, never larger."""
-    from cellguard.workspace import AXIS_LENGTH_STEP_M
-
+def test_mesh_tool_distance_is_exact_end_on_and_side_on(tmp_path):
+    """A capsule against a mesh tool: the distance from the box to the capsule's axis minus
+    its radius, exact (less the 1 um margin) whether the axis ends near the box or passes it.
+    (STL stores float32: the box's corners are off by up to 1e-9 m.)"""
     box = tmp_path / "box.stl"
     trimesh.creation.box(extents=(0.1, 0.1, 0.1)).export(box)
     model = load_robot_model(tool={"kind": "mesh", "mesh_path": str(box), "name": "tool"})
@@ -380,14 +380,12 @@ def test_cached_capsule_axis_is_never_farther_than_the_real_one(tmp_path):
     flange = model.chain.link_poses(q)[model.chain.link_index("flange")]
     centre, x_axis, y_axis = flange[:3, 3], flange[:3, 0], flange[:3, 1]
     gap_m, radius_m = 0.08, 0.03
-    for length_m in np.linspace(0.2, 0.2 + 7 * AXIS_LENGTH_STEP_M, 29):
+    exact = gap_m - radius_m - FCL_TOLERANCE_M
+    for length_m in np.linspace(0.05, 0.4, 15):
         near = centre + x_axis * (0.05 + gap_m)
-        end_on = HumanSegment("hand", near + x_axis * length_m, near, radius_m)
-        r = ws_box.min_distance(q, [end_on])
-        assert r.robot_link == "tool"
-        exact = gap_m - radius_m
-        assert exact - AXIS_LENGTH_STEP_M / 2 - 1e-5 <= r.distance_m <= exact + 1e-9, (length_m, r.distance_m)
-        # side-on (closest point inside the axis): the extension changes nothing
-        mid = centre + x_axis * (0.05 + gap_m)
-        side_on = HumanSegment("hand", mid - y_axis * length_m / 2, mid + y_axis * length_m / 2, radius_m)
-        assert ws_box.min_distance(q, [side_on]).distance_m == pytest.approx(exact, abs=1e-5)
+        end_on = ws_box.min_distance(q, [HumanSegment("hand", near + x_axis * length_m, near, radius_m)])
+        assert end_on.robot_link == "tool"
+        assert end_on.distance_m == pytest.approx(exact, abs=1e-8), length_m
+        np.testing.assert_allclose(end_on.human_point, near - x_axis * radius_m, atol=1e-8)
+        side_on = ws_box.min_distance(q, [HumanSegment("hand", near - y_axis * length_m / 2, near + y_axis * length_m / 2, radius_m)])
+        assert side_on.distance_m == pytest.approx(exact, abs=1e-8), length_m

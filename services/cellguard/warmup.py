@@ -24,6 +24,27 @@ def warm_up_workspace(workspace) -> None:
     workspace.min_distance(q, segs)
 
 
+def warm_up_mesh_kernels() -> None:
+    """Both mesh narrow-phase kernels (robots with mesh geometry: CAD URDFs, mesh tools),
+    on the default model with a small mesh tool."""
+    import tempfile
+    from pathlib import Path
+
+    import trimesh
+
+    from cellguard.robot_model import load_robot_model
+    from cellguard.workspace import HumanSegment, Workspace
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "tool.stl"
+        trimesh.creation.box(extents=(0.05, 0.05, 0.05)).export(path)
+        ws = Workspace(load_robot_model(tool={"kind": "mesh", "mesh_path": str(path), "name": "tool"}))
+    warm_up_workspace(ws)
+    flange = ws.model.chain.link_poses(np.zeros(ws.model.chain.n_joints))[-1, :3, 3]
+    seg = HumanSegment(name="hand", a=flange + [0.0, 0.0, 0.2], b=flange + [0.0, 0.1, 0.2], radius_m=0.05)
+    ws.min_distance(np.zeros(ws.model.chain.n_joints), [seg], pairs=True)
+
+
 def main(argv=None) -> int:
     t0 = time.perf_counter()
     from cellguard.robot_model import load_robot_model
@@ -31,6 +52,7 @@ def main(argv=None) -> int:
 
     model = load_robot_model()
     warm_up_workspace(Workspace(model))
+    warm_up_mesh_kernels()
     model.chain.link_poses(np.zeros(len(model.chain.joint_names)))
     try:
         from cellguard.lookahead import RobotMotion

@@ -13,14 +13,17 @@ Method
 1. Forward kinematics for every link (``Chain.link_poses``).
 2. Robot capsules/spheres vs human capsules: closed-form segment-segment distance minus
    both radii, vectorised over all pairs (exact, no solver tolerance).
-3. Every other pair (robot mesh/box/cylinder, or a human cylinder) goes to fcl. Each such
-   robot primitive has a bounding capsule computed at load time; the capsule distance is
-   a lower bound on the true distance, so pairs are evaluated in increasing order of that
-   bound and skipped once the bound is not below the best distance found (broad phase).
+3. Every other pair has a lower bound from bounding capsules computed at load time, so
+   pairs are evaluated in increasing order of that bound and skipped once the bound is not
+   below the best distance found (broad phase). Robot meshes vs human capsules: the
+   distance from the mesh to the capsule's axis segment minus its radius, all such pairs
+   in one compiled call (``cellguard.mesh_distance``: exact segment-triangle distances over
+   a bounding-volume tree built once per mesh). The rest (robot boxes and cylinders, human
+   cylinders) go to fcl.
 4. Simplified meshes carry ``deviation_m`` (an upper bound on how far the original
    surface can be from them); it is subtracted, so a reported distance never exceeds the
-   distance to the original geometry. fcl results are also reduced by
-   ``FCL_TOLERANCE_M`` to absorb its iterative solver's tolerance.
+   distance to the original geometry. Every result is also reduced by ``FCL_TOLERANCE_M``
+   (fcl's iterative solvers' tolerance; for the closed-form mesh distances a margin).
 
 Contact (any pair at or below zero) is reported as ``distance_m == 0.0`` with
 ``penetrating=True`` — never a positive number. With a simplified mesh, "contact" means
@@ -29,13 +32,12 @@ Contact (any pair at or below zero) is reported as ``distance_m == 0.0`` with
 Frames: every point and segment passed in or returned is in the robot base frame
 (the root link of the URDF), metres.
 
-Limitation: fcl computes distances between surfaces; a human segment entirely inside a
+Limitation: mesh distances are between surfaces; a human segment entirely inside a
 closed robot mesh (it would have to pass through the surface first) reads as positive.
 """
 
 from __future__ import annotations
 
-import heapq
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -50,6 +52,7 @@ from cellguard.geometry import (
     segment_segment_closest_scalar,
     z_axis_frame,
 )
+from cellguard.mesh_distance import MeshTrees, mesh_capsules_min, mesh_capsules_table
 from cellguard.robot_model import Primitive, RobotModel
 
 __all__ = [
@@ -68,12 +71,6 @@ HUMAN_SHAPES = ("capsule", "cylinder")
 JOINT_LIMIT_TOLERANCE_RAD = 1e-6
 MIN_SEGMENT_LENGTH_M = 1e-6
 FCL_TOLERANCE_M = 1e-6
-# Human capsule axes go to fcl as canonical collinear triangles, built once per length
-# rounded UP to this step and centred on the real axis: the cached axis contains the real
-# one and is at most half a step longer at each end, so a distance to it is never larger
-# than the distance to the real axis and at most this much smaller.
-AXIS_LENGTH_STEP_M = 1e-5
-AXIS_CACHE_SIZE = 512
 
 
 def _point3(value, field_name: str) -> np.ndarray:
@@ -298,10 +295,16 @@ class Workspace:
         self._deviation = np.array([p.deviation_m for p in model.primitives], dtype=float)
         self._deviation_list = self._deviation.tolist()
         self._request = fcl.DistanceRequest(enable_nearest_points=True, enable_signed_distance=True)
-        # Mesh vs axis: triangle-triangle distances, 0 on contact; the signed-distance machinery
-        # (penetration depth for shape pairs) only costs time there.
-        self._mesh_request = fcl.DistanceRequest(enable_nearest_points=True)
-        self._axis_cache: dict[int, object] = {}  # length steps -> fcl.BVHModel, LRU order
+        # robot meshes: bounding-volume trees for the compiled mesh-capsule narrow phase
+        meshes = [i for i, p in enumerate(model.primitives) if p.kind == "mesh"]
+        self._mesh_of = np.full(len(model.primitives), -1, dtype=np.int64)
+        self._mesh_of[meshes] = np.arange(len(meshes))
+        self._mesh_link = np.array([self._fcl_bodies[i].link_index for i in meshes], dtype=np.int64)
+        self._mesh_lfg = np.array([self._fcl_bodies[i].link_from_geometry for i in meshes], dtype=float).reshape(-1, 4, 4)
+        self._mesh_deviation = self._deviation[meshes] if meshes else np.zeros(0)
+        self._mesh_body = [model.primitives[i].body for i in meshes]
+        self._trees = MeshTrees([(model.primitives[i].vertices_m, model.primitives[i].faces) for i in meshes])
+        self._tree_arrays = self._trees.arrays()
 
     # ------------------------------------------------------------------ build helpers
     def _fcl_geometry(self, prim: Primitive):
@@ -401,90 +404,61 @@ class Workspace:
                         name = segs[j2 if hi is None else int(hi[j2])].name
                         table.append(PairDistance(self._cap_body[i2], name, max(float(d[i2, j2]), 0.0), rp, hp))
 
-        # ---- fcl pairs: (robot primitive, segment) not both closed-form
+        # ---- every pair not both closed-form, nearest lower bound first
         need = ~(self._is_closed_form[:, None] & h_capsule[None, :])
         n_queries = 0
         if need.any():
             pi_idx, si_idx = np.nonzero(need)
-            lb = self._lower_bounds(poses, pi_idx, si_idx, h_a, h_b, h_r)
-            lb_list, pi_list, si_list = lb.tolist(), pi_idx.tolist(), si_idx.tolist()
-            # Pairs in increasing order of their lower bound (a heap: bounds can rise below).
-            heap = sorted(zip(lb_list, range(len(lb_list))))
-            pair_of = {(pi, si): k for k, (pi, si) in enumerate(zip(pi_list, si_list))}
-            done = [False] * len(lb_list)
+            mesh_of = self._mesh_of[pi_idx]
+            in_tree = (mesh_of >= 0) & h_capsule[si_idx]
+            if in_tree.any():
+                # robot meshes vs human capsules: one compiled call (mesh_distance)
+                caps = np.flatnonzero(h_capsule)
+                trees = self._tree_arrays
+                if pairs:
+                    rows = np.empty((len(self._mesh_link), len(caps), 7))
+                    mesh_capsules_table(poses, self._mesh_link, self._mesh_lfg, self._mesh_deviation, FCL_TOLERANCE_M,
+                                        *trees, *self._trees.heap(1), h_a, h_b, h_r, caps, rows)
+                    n_queries += rows.shape[0] * rows.shape[1]
+                    for m, c in np.ndindex(rows.shape[:2]):
+                        d, body, seg = float(rows[m, c, 0]), self._mesh_body[m], segs[caps[c]].name
+                        table.append(PairDistance(body, seg, max(d, 0.0), rows[m, c, 1:4].copy(), rows[m, c, 4:7].copy()))
+                        if d < best_d:
+                            best_d, best = d, (rows[m, c, 1:4], rows[m, c, 4:7], body, seg)
+                else:
+                    out = np.empty(7)
+                    m, c, n = mesh_capsules_min(poses, self._mesh_link, self._mesh_lfg, self._mesh_deviation,
+                                                FCL_TOLERANCE_M, *trees, *self._trees.heap(len(caps)),
+                                                h_a, h_b, h_r, caps, best_d, out)
+                    n_queries += int(n)
+                    if m >= 0:
+                        best_d = float(out[0])
+                        best = (out[1:4], out[4:7], self._mesh_body[m], segs[caps[c]].name)
+            # everything else (robot boxes and cylinders, human cylinders): fcl shape queries
+            rest = np.flatnonzero(~in_tree)
+            lb = self._lower_bounds(poses, pi_idx[rest], si_idx[rest], h_a, h_b, h_r) if len(rest) else None
             fcl = self._fcl
             bodies, deviation, request = self._fcl_bodies, self._deviation_list, self._request
-            human_objs: dict[tuple[int, bool], object] = {}
-            placed: set[int] = set()
-            capsule_segs = [i for i, sg in enumerate(segs) if sg.shape == "capsule"]
-            union = None     # every capsule axis in one fcl object (built on first use)
-            union_done: set[int] = set()
-            while heap:
-                bound, k = heapq.heappop(heap)
-                if done[k] or bound != lb_list[k]:
-                    continue                         # resolved, or superseded by a higher bound
-                if not pairs and bound >= best_d:
+            for j in np.argsort(lb, kind="stable").tolist() if lb is not None else ():
+                k = int(rest[j])
+                if not pairs and (lb[j] >= best_d or best_d <= 0.0):
                     break
-                pi, si = pi_list[k], si_list[k]
-                body = bodies[pi]
-                seg = segs[si]
-                if pi not in placed:
-                    placed.add(pi)
-                    pose = poses[body.link_index]
-                    if not body.at_link_origin:
-                        pose = pose @ body.link_from_geometry
-                    body.obj.setTransform(fcl.Transform(pose[:3, :3], pose[:3, 3]))
-                # Mesh vs capsule: distance from the mesh to the capsule's axis segment
-                # (a collinear triangle, exact triangle-triangle distance in fcl's
-                # BVH-BVH traversal) minus the radius. Much faster and more accurate
-                # than GJK against an fcl.Capsule. Everything else: fcl shape queries.
-                as_segment = body.is_mesh and seg.shape == "capsule"
+                pi, si = int(pi_idx[k]), int(si_idx[k])
+                body, seg = bodies[pi], segs[si]
+                pose = poses[body.link_index]
+                if not body.at_link_origin:
+                    pose = pose @ body.link_from_geometry
+                body.obj.setTransform(fcl.Transform(pose[:3, :3], pose[:3, 3]))
                 res = fcl.DistanceResult()
-                if as_segment and len(capsule_segs) > 1 and not pairs and pi not in union_done:
-                    union_done.add(pi)       # once per body; its other pairs go one by one
-                    # All axes at once: the nearest one (j) gets its exact distance; for
-                    # every other axis i the union distance is a lower bound of its own, so
-                    # its pair's bound rises to (union - r_i) and it is looked at again only
-                    # if that can still beat the best (never when r_i <= r_j).
-                    if union is None:
-                        union = self._axes_object(segs, capsule_segs)
-                    raw_axis = fcl.distance(body.obj, union, self._mesh_request, res)
-                    # The axis holding the nearest point (found from the point itself, not
-                    # from fcl's primitive index).
-                    si = min(capsule_segs, key=lambda i: _point_axis_distance(res.nearest_points[1], segs[i]))
-                    seg = segs[si]
-                    done[pair_of[(pi, si)]] = True   # resolved exactly (the popped pair may not be)
-                    for i in capsule_segs:
-                        ki = pair_of.get((pi, i))
-                        if ki is not None and not done[ki]:
-                            raised = raw_axis - segs[i].radius_m - FCL_TOLERANCE_M - deviation[pi]
-                            if raised > lb_list[ki]:
-                                lb_list[ki] = raised
-                                heapq.heappush(heap, (raised, ki))
-                    if not done[k]:                  # popped but not the nearest axis: back in
-                        heapq.heappush(heap, (lb_list[k], k))
-                else:
-                    done[k] = True
-                    key = (si, as_segment)
-                    human = human_objs.get(key)
-                    if human is None:
-                        human = human_objs[key] = self._axis_object(seg) if as_segment else self._human_object(seg)
-                    raw_axis = fcl.distance(body.obj, human, self._mesh_request if as_segment else request, res)
+                raw = fcl.distance(body.obj, self._human_object(seg), request, res)
                 n_queries += 1
                 rp, hp = res.nearest_points
-                raw = raw_axis
-                if as_segment:
-                    raw = raw_axis - seg.radius_m
-                    if raw_axis > 1e-12:
-                        hp = hp + (rp - hp) * (seg.radius_m / raw_axis)
                 d = raw - FCL_TOLERANCE_M - deviation[pi] if raw > 0.0 else -1.0
                 if pairs:
                     table.append(PairDistance(body.primitive.body, seg.name, max(d, 0.0), np.array(rp), np.array(hp)))
                 if d < best_d:
                     best_d = d
                     best = (rp, hp, body.primitive.body, seg.name)
-                    if best_d <= 0.0 and not pairs:
-                        break
 
         if best is None:
             raise InvalidInput("model", "robot model has no collision geometry")
@@ -540,35 +514,6 @@ class Workspace:
         per_prim = np.maximum(per_prim, whole)
         return per_prim[pi_idx, si_idx] - self._deviation[pi_idx]
 
-    def _axes_object(self, segs: Sequence[HumanSegment], indices: Sequence[int]):
-        """The axes of ``segs[indices]`` as one fcl object in the base frame: triangle t is
-        the collinear triangle (a, midpoint, b) of ``segs[indices[t]]``."""
-        fcl = self._fcl
-        verts = np.empty((3 * len(indices), 3))
-        for t, i in enumerate(indices):
-            a, b = segs[i].a, segs[i].b
-            verts[3 * t] = a
-            verts[3 * t + 1] = 0.5 * (a + b)
-            verts[3 * t + 2] = b
-        tris = np.arange(3 * len(indices), dtype=np.int32).reshape(-1, 3)
-        return fcl.CollisionObject(_bvh(fcl, verts, tris), fcl.Transform())
-
-    def _axis_object(self, seg: HumanSegment):
-        """The capsule's axis as an fcl object placed in the base frame (see
-        ``AXIS_LENGTH_STEP_M``): a canonical collinear triangle from the cache, moved by a
-        rigid transform, so no BVH is built per call."""
-        fcl = self._fcl
-        steps = max(1, math.ceil(seg.length_m / AXIS_LENGTH_STEP_M - 1e-9))
-        geom = self._axis_cache.pop(steps, None)
-        if geom is None:
-            half = 0.5 * steps * AXIS_LENGTH_STEP_M
-            geom = _bvh(fcl, [[0.0, 0.0, -half], [0.0, 0.0, 0.0], [0.0, 0.0, half]], _ONE_TRIANGLE)
-            if len(self._axis_cache) >= AXIS_CACHE_SIZE:
-                self._axis_cache.pop(next(iter(self._axis_cache)))
-        self._axis_cache[steps] = geom  # most recently used last
-        frame = z_axis_frame(seg.a, seg.b)
-        return fcl.CollisionObject(geom, fcl.Transform(frame[:3, :3], frame[:3, 3]))
-
     def _human_object(self, seg: HumanSegment):
         fcl = self._fcl
         frame = z_axis_frame(seg.a, seg.b)
@@ -580,9 +525,6 @@ class Workspace:
         return fcl.CollisionObject(geom, fcl.Transform(frame[:3, :3], frame[:3, 3]))
 
 
-_ONE_TRIANGLE = np.array([[0, 1, 2]], dtype=np.int32)
-
-
 def _bvh(fcl, vertices, faces):
     """An fcl BVH model of triangles (vertices (n, 3) metres, faces (m, 3) indices)."""
     vertices = np.asarray(vertices, dtype=float)
@@ -592,16 +534,6 @@ def _bvh(fcl, vertices, faces):
     bvh.addSubModel(vertices, faces)
     bvh.endModel()
     return bvh
-
-
-def _point_axis_distance(p, seg: HumanSegment) -> float:
-    """Distance (m) from point p to the segment's axis a-b."""
-    ax, ay, az = seg.a
-    dx, dy, dz = seg.b[0] - ax, seg.b[1] - ay, seg.b[2] - az
-    px, py, pz = p[0] - ax, p[1] - ay, p[2] - az
-    t = (px * dx + py * dy + pz * dz) / (dx * dx + dy * dy + dz * dz)
-    t = 0.0 if t < 0.0 else 1.0 if t > 1.0 else t
-    return math.sqrt((px - t * dx) ** 2 + (py - t * dy) ** 2 + (pz - t * dz) ** 2)
 
 
 def _capsule_points(a1, b1, r1, a2, b2, r2) -> tuple[np.ndarray, np.ndarray]:
