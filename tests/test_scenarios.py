@@ -271,6 +271,7 @@ def test_truth_measures_stop_resume_and_cycle_time(tmp_path):
     lost = (0.05 + (t_leave + 0.5 - 0.6) + 0.2) / t["window_s"]
     assert t["cycle_time_lost"] == pytest.approx(lost, abs=0.06)
     assert t["peak_decel_mps2"] > 3.0                # ~1 m/s to 0 in 0.1 s (smoothed over 56 ms)
+    assert t["window_peak_decel_mps2"] >= t["peak_decel_mps2"]   # the stop is within the window
     assert (run / "series.npz").exists()
 
 
@@ -288,6 +289,9 @@ def test_truth_sees_contact_when_the_robot_runs_into_the_hand(tmp_path):
                          start_tau_s=start_tau)
     t = evaluate_run(run, prefer_cad=False)
     assert t["contact"] is True and t["contact_robot_moving"] is True
+    # no slow-down: no stop to measure (the program's own blends are not a stop)
+    assert t["slowdown_t_s"] is None and t["peak_decel_mps2"] is None
+    assert t["window_peak_decel_mps2"] > 0.0
     assert t["min_separation_m"] == 0.0
     assert t["slowdown_t_s"] is None and t["stop_distance_m"] is None
 
@@ -340,7 +344,8 @@ def test_findings_name_the_paper_law_contacts_and_check_the_targets():
     def entry(v, contacts):
         return {"info": {"hand_speed_mps": v, "reaction_delay_ms": 400.0, "target": "tool", "direction": "head_on"},
                 "laws": {law: {"status": "ran", "contact": c, "min_separation_m": 0.0 if c else 0.05,
-                               "stop_distance_m": 0.2, "cycle_time_lost": 0.3, "contact_robot_moving": c}
+                               "stop_distance_m": 0.2, "cycle_time_lost": 0.3, "contact_robot_moving": c,
+                               "peak_decel_mps2": 12.0 if c else 2.0, "peak_jerk_mps3": 300.0}
                          for law, c in contacts.items()}}
 
     data = {"laws": ["lasota", "lasota_lookahead", "iso15066"], "scenarios": {
@@ -351,7 +356,10 @@ def test_findings_name_the_paper_law_contacts_and_check_the_targets():
     assert f["targets"]["lasota_lookahead"]["no_contact_up_to_1.6_mps"] is True
     assert f["targets"]["lasota_lookahead"]["no_contact_at_2.0_mps"] is False
     assert f["targets"]["iso15066"]["no_contact_at_2.0_mps"] is True
+    assert f["stops"]["lasota"] == {"runs_with_a_stop": 2, "peak_decel_mps2_median": 7.0, "peak_decel_mps2_max": 12.0,
+                                    "peak_jerk_mps3_median": 300.0}
     md = markdown(data)
+    assert "- iso15066: 2 stops; peak deceleration median 2.0, max 2.0 m/s^2" in md
     assert "| fast | **CONTACT** / 0 mm / 200 mm / 30 % |" in md
     assert "- fast: hand 2.0 m/s" in md
 

@@ -13,6 +13,8 @@ import math
 import os
 from pathlib import Path
 
+import numpy as np
+
 TABLE_COLUMNS = ("contact", "min_separation_m", "stop_distance_m", "cycle_time_lost")
 ISO_LAW = "iso15066"
 LOOKAHEAD_LAW = "lasota_lookahead"
@@ -103,6 +105,16 @@ def findings(data: dict) -> dict:
             "not_run": [n for n, e in data["scenarios"].items()
                         if e["laws"].get(law, {}).get("status") != "ran"],
         }
+    out["stops"] = {}
+    for law in data["laws"]:
+        decel = [t["peak_decel_mps2"] for e in data["scenarios"].values()
+                 if (t := e["laws"].get(law, {})).get("status") == "ran" and t.get("peak_decel_mps2") is not None]
+        jerk = [t["peak_jerk_mps3"] for e in data["scenarios"].values()
+                if (t := e["laws"].get(law, {})).get("status") == "ran" and t.get("peak_jerk_mps3") is not None]
+        out["stops"][law] = {"runs_with_a_stop": len(decel),
+                             "peak_decel_mps2_median": float(np.median(decel)) if decel else None,
+                             "peak_decel_mps2_max": max(decel) if decel else None,
+                             "peak_jerk_mps3_median": float(np.median(jerk)) if jerk else None}
     return out
 
 
@@ -154,6 +166,17 @@ def markdown(data: dict, meta: dict | None = None) -> str:
                      + (f" (contacts: {', '.join(t['contacts_up_to_1.6_mps'])})" if t["contacts_up_to_1.6_mps"] else "")
                      + f"; no contact at 2.0 m/s: {t['no_contact_at_2.0_mps']}"
                      + (f" (contacts: {', '.join(t['contacts_at_2.0_mps'])})" if t["contacts_at_2.0_mps"] else ""))
+    lines += ["", "## The stops", "",
+              "Peak tool deceleration and jerk from the first slow-down to standstill (the program's own "
+              "blends reach about 16 m/s^2 at 50 % program speed; a stop at once from full speed, RAPID "
+              "StopMove in the emulator, about 11-14 m/s^2):", ""]
+    for law, st in f["stops"].items():
+        if not st["runs_with_a_stop"]:
+            lines.append(f"- {law}: no stop")
+            continue
+        lines.append(f"- {law}: {st['runs_with_a_stop']} stops; peak deceleration median "
+                     f"{st['peak_decel_mps2_median']:.1f}, max {st['peak_decel_mps2_max']:.1f} m/s^2; peak jerk "
+                     f"median {st['peak_jerk_mps3_median']:.0f} m/s^3")
     lines.append("")
     return "\n".join(lines)
 
@@ -163,7 +186,6 @@ def plot_scenario(out_dir: Path, name: str, entry: dict, laws: list[str]) -> str
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     fig, axes = plt.subplots(3, 1, figsize=(9, 7.5), sharex=True)
     any_line = False

@@ -24,8 +24,10 @@ Measures (all in the scenario window: script time 0 to the end of the recording)
   held (joints unchanged for 3 frames while the override written is 0: a dwell of the
   program at full override is not a stop); ``stop_time_s`` and ``stop_distance_m`` (tool path
   length) between the two;
-- ``peak_decel_mps2`` and ``peak_jerk_mps3`` of the tool (flange): positions resampled to a
-  uniform 8 ms grid, Savitzky-Golay derivatives over 7 samples (56 ms), order 3;
+- ``peak_decel_mps2`` and ``peak_jerk_mps3`` of the tool (flange) during the stop (first
+  slow-down to standstill, or to the end without one): positions resampled to a uniform 8 ms
+  grid, Savitzky-Golay derivatives over 7 samples (56 ms), order 3; ``window_peak_*`` the same
+  over the whole window (there the program's own blends dominate);
 - ``time_stopped_s`` (held, as above); ``time_to_resume_s``: from the start of the withdrawal
   to the robot moving again (0 if it was not held then; null if it did not move again before
   the end);
@@ -256,9 +258,19 @@ def evaluate_run(run_dir: str | os.PathLike, *, prefer_cad: bool = True) -> dict
             path = float(np.sum(np.linalg.norm(np.diff(tool[i_slow:i_stand + 1], axis=0), axis=1))) \
                 if i_stand > i_slow else 0.0
             out.update(standstill_t_s=t_stand, stop_time_s=max(0.0, t_stand - t_slow), stop_distance_m=path)
+    # The stop: from the first slow-down to standstill (or to the end if the robot never came
+    # to rest). Over the whole window the program's own blends dominate (up to 16 m/s^2 at
+    # 50 % program speed): reported apart, as window_peak_*.
     gw = grid >= 0.0
-    out["peak_decel_mps2"] = float(max(0.0, -np.min(a_tan[gw]))) if gw.any() else None
-    out["peak_jerk_mps3"] = float(np.max(jerk[gw])) if gw.any() else None
+    out["window_peak_decel_mps2"] = float(max(0.0, -np.min(a_tan[gw]))) if gw.any() else None
+    out["window_peak_jerk_mps3"] = float(np.max(jerk[gw])) if gw.any() else None
+    out["peak_decel_mps2"] = out["peak_jerk_mps3"] = None
+    if t_slow is not None:
+        t_end = out["standstill_t_s"] if out["standstill_t_s"] is not None else float(grid[-1])
+        gs = (grid >= t_slow) & (grid <= t_end)
+        if gs.any():
+            out["peak_decel_mps2"] = float(max(0.0, -np.min(a_tan[gs])))
+            out["peak_jerk_mps3"] = float(np.max(jerk[gs]))
     out["peak_tool_speed_mps"] = float(np.max(speed[gw])) if gw.any() else None
     # ---- time stopped, time to resume
     dtj = np.diff(tj, append=tj[-1])
