@@ -9,9 +9,11 @@ pairs' trees are walked together best first (one heap of (lower bound, node, pai
 only nodes whose bound is below the final distance are ever opened. That walk is also the
 broad phase: a link whose root volume is too far is never looked at.
 
-Bounding volumes are line-swept spheres (a segment along the node's principal axis and the
-radius that encloses every vertex below it): the distance from the query segment to that
-segment minus the radius is a lower bound for every triangle below. Leaves hold up to
+Each node's bounding volume is two at once, both enclosing every vertex below it: an oriented
+box on the vertices' principal axes, and a line-swept sphere (a segment along the first axis
+and a radius). A node's lower bound is the larger of the query segment's largest gap along
+one box axis (cheap, tried first) and its distance to the swept sphere's segment minus the
+radius. Median splits along the first axis; leaves hold up to
 ``LEAF_SIZE`` triangles; the segment-triangle distance is exact (closed form): zero if the
 segment crosses the triangle, otherwise the smallest of its distances to the three edges
 and of each end point's distance to the face when it projects inside.
