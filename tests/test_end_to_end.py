@@ -154,3 +154,19 @@ def test_sigint_stops_every_process(tmp_path):
     assert not children_alive(tmp_path), "processes left after Ctrl-C"
     assert (tmp_path / "report.json").exists()
     assert "sensing-to-actuation latency" in stdout
+
+
+def test_sigint_during_start_up_stops_without_claiming_the_cell_ran(tmp_path):
+    """Ctrl-C before every service has reported health: the cell is stopped and the banner
+    that says it is up (and the status line) never appear."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen([venv_bin("cellguard"), "up", "--out", str(tmp_path), "-l", endpoint, "--no-rerun"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (tmp_path / "recorder.log").exists():   # the recorder starts first
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert "cellguard up: cell" not in stdout, stdout
+    assert not children_alive(tmp_path), "processes left after Ctrl-C"

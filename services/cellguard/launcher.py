@@ -267,9 +267,10 @@ def up(argv=None) -> int:
                 if name == "recorder":
                     _wait_for_health(status, cell, {"recorder"}, stop_requested, timeout_s=args.startup_timeout_s)
             _wait_for_health(status, cell, set(SERVICE_ORDER), stop_requested, timeout_s=args.startup_timeout_s)
-            print(f"cellguard up: cell {args.cell}, robot {robot_name}, controller {controller}, out {out_dir}",
-                  flush=True)
-            failed = _supervise(args, status, cell, stop_requested)
+            if not stop_requested.is_set():  # (a stop request during start-up ends the wait early)
+                print(f"cellguard up: cell {args.cell}, robot {robot_name}, controller {controller}, out {out_dir}",
+                      flush=True)
+                failed = _supervise(args, status, cell, stop_requested)
         except StartupError as exc:
             failed = str(exc)
         finally:

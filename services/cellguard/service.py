@@ -36,6 +36,11 @@ from cellguard.streams import key
 from cellguard.v1 import messages_pb2 as pb
 
 HEALTH_PERIOD_S = 0.5
+# Start-up (Zenoh session, declarations) that has not finished by then is hung: stacks to the
+# log, then exit 1. Seen: a declaration blocked on a lock inside Zenoh while the peer links of
+# a whole cell were being set up, about one start in 30 on a busy 2-core machine.
+STARTUP_STACKS_AFTER_S = 10.0
+STARTUP_FORCE_AFTER_S = 10.5
 EXIT_STACKS_AFTER_S = 3.0
 EXIT_FORCE_AFTER_S = 3.5
 
@@ -170,6 +175,24 @@ class ServiceRuntime:
     def __enter__(self):
         if self._install_signals:
             install_stop_handlers()
+        # A hung start-up must not leave a silent process behind (its outputs never start,
+        # which downstream already treats as stop): the launcher or systemd must see it fail.
+        faulthandler.dump_traceback_later(STARTUP_STACKS_AFTER_S, exit=False, file=sys.stderr)
+        watchdog = threading.Timer(STARTUP_FORCE_AFTER_S, self._startup_hung)
+        watchdog.daemon = True
+        watchdog.start()
+        try:
+            return self._start()
+        finally:
+            watchdog.cancel()
+            faulthandler.cancel_dump_traceback_later()
+
+    def _startup_hung(self) -> None:
+        self.log.error("start-up hung for %.1f s (stacks above): exiting", STARTUP_FORCE_AFTER_S)
+        logging.shutdown()
+        os._exit(1)
+
+    def _start(self):
         # Before Zenoh starts its threads, so they inherit the scheduling policy.
         apply_rt_priority(self.bus.rt_priority, self.log)
         self._cpu_latency_fd = request_cpu_latency(self.bus.cpu_latency_us, self.log)

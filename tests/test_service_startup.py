@@ -1,0 +1,65 @@
+"""A service whose start-up hangs (its Zenoh session or a declaration never returns) does
+not stay behind silently: it logs where it hung and exits 1, so the launcher or systemd sees
+a failed service."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+import time
+
+
+def test_hung_start_up_logs_the_stacks_and_exits_1():
+    script = textwrap.dedent("""
+        import time
+        from dataclasses import dataclass
+        import cellguard.service as service
+        from cellguard.config import BusSettings
+
+        @dataclass
+        class Settings:
+            pass
+
+        service.STARTUP_STACKS_AFTER_S = 0.5
+        service.STARTUP_FORCE_AFTER_S = 1.0
+
+        def never_returns(bus):
+            time.sleep(3600)
+
+        service.open_session = never_returns
+        with service.ServiceRuntime("probe-startup", BusSettings(), Settings()):
+            print("not reached", flush=True)
+    """)
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    elapsed = time.monotonic() - t0
+    assert proc.returncode == 1, proc.stderr
+    assert "not reached" not in proc.stdout
+    assert "never_returns" in proc.stderr          # the stacks say where it hung
+    assert "start-up hung for 1.0 s" in proc.stderr
+    assert elapsed < 30
+
+
+def test_normal_start_up_is_not_cut_short():
+    script = textwrap.dedent("""
+        import time
+        from dataclasses import dataclass
+        import cellguard.service as service
+        from cellguard.config import BusSettings
+
+        @dataclass
+        class Settings:
+            pass
+
+        service.STARTUP_STACKS_AFTER_S = 0.5
+        service.STARTUP_FORCE_AFTER_S = 1.0
+        with service.ServiceRuntime("probe-startup", BusSettings(mode="peer", listen=("tcp/127.0.0.1:0",)), Settings(),
+                                    install_signals=False):
+            time.sleep(1.5)                          # past the start-up deadline: still running
+            print("ran", flush=True)
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert "ran" in proc.stdout
+    assert "start-up hung" not in proc.stderr
