@@ -9,20 +9,24 @@ import sys
 import textwrap
 import time
 
+# a service runtime with a 1 s start-up deadline
+HEADER = textwrap.dedent("""
+    import time
+    from dataclasses import dataclass
+    import cellguard.service as service
+    from cellguard.config import BusSettings
+
+    @dataclass
+    class Settings:
+        pass
+
+    service.STARTUP_STACKS_AFTER_S = 0.5
+    service.STARTUP_FORCE_AFTER_S = 1.0
+""")
+
 
 def test_hung_start_up_logs_the_stacks_and_exits_1():
-    script = textwrap.dedent("""
-        import time
-        from dataclasses import dataclass
-        import cellguard.service as service
-        from cellguard.config import BusSettings
-
-        @dataclass
-        class Settings:
-            pass
-
-        service.STARTUP_STACKS_AFTER_S = 0.5
-        service.STARTUP_FORCE_AFTER_S = 1.0
+    script = HEADER + textwrap.dedent("""
 
         def never_returns(bus):
             time.sleep(3600)
@@ -42,18 +46,7 @@ def test_hung_start_up_logs_the_stacks_and_exits_1():
 
 
 def test_normal_start_up_is_not_cut_short():
-    script = textwrap.dedent("""
-        import time
-        from dataclasses import dataclass
-        import cellguard.service as service
-        from cellguard.config import BusSettings
-
-        @dataclass
-        class Settings:
-            pass
-
-        service.STARTUP_STACKS_AFTER_S = 0.5
-        service.STARTUP_FORCE_AFTER_S = 1.0
+    script = HEADER + textwrap.dedent("""
         with service.ServiceRuntime("probe-startup", BusSettings(mode="peer", listen=("tcp/127.0.0.1:0",)), Settings(),
                                     install_signals=False):
             time.sleep(1.5)                          # past the start-up deadline: still running

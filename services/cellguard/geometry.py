@@ -283,6 +283,37 @@ _numba = _load_numba()
 HAVE_NUMBA = _numba is not None
 
 
+def _segseg_py(px, py, pz, qx, qy, qz, ux, uy, uz, vx, vy, vz):
+    """Squared distance between segments p-q and u-v and the parameters of the closest
+    points: (d2, s on u-v, t on p-q), scalars in and out (for the compiled kernels)."""
+    d1x = vx - ux
+    d1y = vy - uy
+    d1z = vz - uz
+    d2x = qx - px
+    d2y = qy - py
+    d2z = qz - pz
+    rx = ux - px
+    ry = uy - py
+    rz = uz - pz
+    a = d1x * d1x + d1y * d1y + d1z * d1z
+    e = d2x * d2x + d2y * d2y + d2z * d2z
+    b = d1x * d2x + d1y * d2y + d1z * d2z
+    c = d1x * rx + d1y * ry + d1z * rz
+    f = d2x * rx + d2y * ry + d2z * rz
+    denom = a * e - b * b
+    s = (b * f - c * e) / denom if denom > 0.0 else 0.0
+    s = min(max(s, 0.0), 1.0)
+    t = min(max((b * s + f) / e, 0.0), 1.0) if e > 0.0 else 0.0
+    s = min(max((b * t - c) / a, 0.0), 1.0) if a > 0.0 else 0.0
+    wx = rx + s * d1x - t * d2x
+    wy = ry + s * d1y - t * d2y
+    wz = rz + s * d1z - t * d2z
+    return wx * wx + wy * wy + wz * wz, s, t
+
+
+segseg = _numba.njit(cache=True, nogil=True, inline="always")(_segseg_py) if HAVE_NUMBA else _segseg_py
+
+
 def _capsule_min_py(poses, cap_link, cap_a, cap_b, cap_r, ha, hb, hr, table):
     """Minimum over all (robot capsule, human capsule) pairs, plain Python loops.
 
@@ -309,32 +340,15 @@ def _capsule_min_py(poses, cap_link, cap_a, cap_b, cap_r, ha, hb, hr, table):
         for k in range(3):
             ra[k] = poses[li, k, 0] * cap_a[i, 0] + poses[li, k, 1] * cap_a[i, 1] + poses[li, k, 2] * cap_a[i, 2] + poses[li, k, 3]
             rb[k] = poses[li, k, 0] * cap_b[i, 0] + poses[li, k, 1] * cap_b[i, 1] + poses[li, k, 2] * cap_b[i, 2] + poses[li, k, 3]
-        d1x = rb[0] - ra[0]
-        d1y = rb[1] - ra[1]
-        d1z = rb[2] - ra[2]
-        a = d1x * d1x + d1y * d1y + d1z * d1z
         for j in range(m):
-            d2x = hb[j, 0] - ha[j, 0]
-            d2y = hb[j, 1] - ha[j, 1]
-            d2z = hb[j, 2] - ha[j, 2]
-            rx = ra[0] - ha[j, 0]
-            ry = ra[1] - ha[j, 1]
-            rz = ra[2] - ha[j, 2]
-            e = d2x * d2x + d2y * d2y + d2z * d2z
-            b = d1x * d2x + d1y * d2y + d1z * d2z
-            c = d1x * rx + d1y * ry + d1z * rz
-            f = d2x * rx + d2y * ry + d2z * rz
-            denom = a * e - b * b
-            s = (b * f - c * e) / denom if denom > 0.0 else 0.0
-            s = min(max(s, 0.0), 1.0)
-            t = min(max((b * s + f) / e, 0.0), 1.0) if e > 0.0 else 0.0
-            s = min(max((b * t - c) / a, 0.0), 1.0) if a > 0.0 else 0.0
-            c1x = ra[0] + s * d1x
-            c1y = ra[1] + s * d1y
-            c1z = ra[2] + s * d1z
-            c2x = ha[j, 0] + t * d2x
-            c2y = ha[j, 1] + t * d2y
-            c2z = ha[j, 2] + t * d2z
+            _, s, t = segseg(ha[j, 0], ha[j, 1], ha[j, 2], hb[j, 0], hb[j, 1], hb[j, 2],
+                             ra[0], ra[1], ra[2], rb[0], rb[1], rb[2])
+            c1x = ra[0] + s * (rb[0] - ra[0])
+            c1y = ra[1] + s * (rb[1] - ra[1])
+            c1z = ra[2] + s * (rb[2] - ra[2])
+            c2x = ha[j, 0] + t * (hb[j, 0] - ha[j, 0])
+            c2y = ha[j, 1] + t * (hb[j, 1] - ha[j, 1])
+            c2z = ha[j, 2] + t * (hb[j, 2] - ha[j, 2])
             ux = c2x - c1x
             uy = c2y - c1y
             uz = c2z - c1z

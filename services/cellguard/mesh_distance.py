@@ -30,6 +30,7 @@ import math
 import numpy as np
 
 from cellguard.geometry import HAVE_NUMBA, _numba
+from cellguard.geometry import segseg as _segseg
 
 __all__ = ["LEAF_SIZE", "MeshTrees", "mesh_capsules_min", "mesh_capsules_table", "segment_mesh_distance"]
 
@@ -140,34 +141,6 @@ def _enclosing_volume(points: np.ndarray):
 
 
 # --------------------------------------------------------------------------- kernels
-def _segseg(px, py, pz, qx, qy, qz, ux, uy, uz, vx, vy, vz):
-    """Squared distance between segments p-q and u-v and the parameters of the closest
-    points (s on u-v, t on p-q). Same clamped formula as ``geometry.capsule_min``."""
-    d1x = vx - ux
-    d1y = vy - uy
-    d1z = vz - uz
-    d2x = qx - px
-    d2y = qy - py
-    d2z = qz - pz
-    rx = ux - px
-    ry = uy - py
-    rz = uz - pz
-    a = d1x * d1x + d1y * d1y + d1z * d1z
-    e = d2x * d2x + d2y * d2y + d2z * d2z
-    b = d1x * d2x + d1y * d2y + d1z * d2z
-    c = d1x * rx + d1y * ry + d1z * rz
-    f = d2x * rx + d2y * ry + d2z * rz
-    denom = a * e - b * b
-    s = (b * f - c * e) / denom if denom > 0.0 else 0.0
-    s = min(max(s, 0.0), 1.0)
-    t = min(max((b * s + f) / e, 0.0), 1.0) if e > 0.0 else 0.0
-    s = min(max((b * t - c) / a, 0.0), 1.0) if a > 0.0 else 0.0
-    wx = rx + s * d1x - t * d2x
-    wy = ry + s * d1y - t * d2y
-    wz = rz + s * d1z - t * d2z
-    return wx * wx + wy * wy + wz * wz, s, t
-
-
 def _segment_triangle(px, py, pz, qx, qy, qz, tris, k, best2):
     """Squared distance from segment p-q to triangle tris[k] when below best2, else best2.
 
@@ -512,7 +485,6 @@ def _segment_mesh_distance_py(root, lss, axes, lo, hi, left, right, first, count
 if HAVE_NUMBA:
     _jit = _numba.njit(cache=True, nogil=True)
     _inline = _numba.njit(cache=True, nogil=True, inline="always")  # small helpers: no call overhead
-    _segseg = _inline(_segseg)
     _segment_triangle = _inline(_segment_triangle)
     _node_bound = _inline(_node_bound)
     _heap_push = _inline(_heap_push)
