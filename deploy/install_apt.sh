@@ -1,7 +1,8 @@
 #!/bin/sh
 # Install a Debian package unless the commands it provides are already there:
 #   deploy/install_apt.sh PACKAGE COMMAND...
-# Used by `make setup` for test tools (ethtool: the fault tests' userspace link impairer).
+# Used by `make setup` for test tools (ethtool: the fault tests' userspace link impairer;
+# prometheus via deploy/prometheus/install.sh).
 # Idempotent; skips with a message where apt-get is not available, we are not root (and have
 # no sudo), or the install fails: the tests that need the tool then skip and say why.
 set -u

@@ -391,7 +391,6 @@ def _mesh_capsules_min_py(poses, mesh_link, mesh_lfg, deviation, tolerance,
     best = best_in
     best_pair = -1
     best_axis = 0.0
-    pts = np.empty(6)
     best_pts = np.empty(6)
     size = 0
     for m in range(n_mesh):

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -48,7 +48,6 @@ from cellguard.geometry import (
     InvalidInput,
     capsule_min,
     readonly,
-    segment_segment_closest,
     segment_segment_closest_scalar,
     z_axis_frame,
 )
@@ -369,7 +368,6 @@ class Workspace:
         q = self.validate_q(q_rad)
         segs = self._as_segments(segments)
         poses = self._chain.link_poses(q)
-        n_h = len(segs)
         h_a = np.array([s.a for s in segs])
         h_b = np.array([s.b for s in segs])
         h_r = np.array([s.radius_m for s in segs])
