@@ -28,7 +28,11 @@ def world():
     return model, Workspace(model)
 
 
-def simulate(world, settings, *, v_h, delay_s, approach_at_s=2.0, duration_s=6.0):
+def simulate(world, settings, *, v_h, delay_s, approach_at_s=2.0, duration_s=6.0, stopmove=False, stops=None,
+             start_y_m=2.6):
+    """``stopmove``: a stop command acts at once (the controller's StopMove, as the emulator
+    and RAPID do) and a run command releases it; else every command goes through the delay.
+    ``stops``: a list that gets (t, path speed fraction) at each stop command."""
     from cellguard_emulator.dynamics import DynamicsConfig, RobotDynamics
     from cellguard_emulator.trajectory import PickPlaceTrajectory
 
@@ -37,7 +41,7 @@ def simulate(world, settings, *, v_h, delay_s, approach_at_s=2.0, duration_s=6.0
     dyn = RobotDynamics(PickPlaceTrajectory(), DynamicsConfig(reaction_delay_s=delay_s), 0.0)
     dyn.release(0.0, 0.0)
     st_sep, st_rs, st_h = Stamper("distance"), Stamper("joints"), Stamper("mocap")
-    start = np.array([0.0, 2.6, 0.35])          # the hand starts 2.6 m to the side of the base
+    start = np.array([0.0, start_y_m, 0.35])    # the hand starts 2.6 m to the side of the base
     direction = None
     hand = start.copy()
     contact = None
@@ -74,7 +78,16 @@ def simulate(world, settings, *, v_h, delay_s, approach_at_s=2.0, duration_s=6.0
         st_sep.stamp(sep, now)
         cmd = gov.on_separation(sep, now)
         assert cmd.state != "FAULT", cmd.reason
-        dyn.command(t, cmd.override_percent)         # stop too goes through the reaction delay
+        if not stopmove:
+            dyn.command(t, cmd.override_percent)     # stop too goes through the reaction delay
+        elif cmd.mode == pb.SpeedCommand.STOP:
+            if not dyn.stopped and stops is not None:
+                stops.append((t, dyn.path_speed_fraction))
+            dyn.stop(t)
+        elif dyn.stopped:
+            dyn.release(t, cmd.override_percent)
+        else:
+            dyn.command(t, cmd.override_percent)
         log.append((t, r.distance_m, cmd.override_percent, dyn.path_speed_fraction))
         if contact is not None and t > contact[0] + 0.5:
             break
@@ -104,3 +117,22 @@ def test_the_papers_law_alone_is_not_enough_with_a_500_ms_reaction(world):
     still move when the person arrives, because the stop acts 500 ms late."""
     contact, _ = simulate(world, GovernorSettings(), v_h=1.6, delay_s=0.5)
     assert contact is not None and contact[1] > 0.1
+
+
+@pytest.mark.parametrize("approach_at_s", [2.0, 3.4])
+def test_iso15066_eases_to_rest_before_its_stop_when_the_person_walks_in_steadily(world, approach_at_s):
+    """A person walking in at 0.8 m/s from 4.5 m, stops acting at once (StopMove): with the
+    default lead the override path has brought the robot to rest when the law's stop comes;
+    without it (ease_lead_s 0) the stop catches the robot at full speed."""
+    fractions = {}
+    for lead in (math.nan, 0.0):
+        stops = []
+        contact, _ = simulate(world, GovernorSettings(law="iso15066", ease_lead_s=lead), v_h=0.8, delay_s=0.5,
+                              approach_at_s=approach_at_s, duration_s=approach_at_s + 4.5 / 0.8 + 1.0,
+                              stopmove=True, stops=stops, start_y_m=4.5)
+        stops = [x for x in stops if x[0] >= approach_at_s]
+        assert stops, "the law stopped the robot"
+        assert contact is None or contact[1] == 0.0, "robot at rest if the person reaches it"
+        fractions[lead == 0.0] = stops[0][1]
+    assert fractions[False] <= 0.05, f"with the lead: path speed {fractions[False]:.2f} at the stop"
+    assert fractions[True] >= 0.5, f"without the lead: path speed {fractions[True]:.2f} at the stop"

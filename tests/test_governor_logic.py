@@ -167,6 +167,46 @@ def test_easing_lowers_the_override_ahead_of_the_law_but_never_delays_a_stop():
     assert eased, "the anticipation lowered the override before the law did"
 
 
+def test_ease_lead_defaults_to_the_command_delay_where_the_reaction_time_is_covered():
+    assert GovernorSettings().ease_lead == 0.0                  # the paper's law as published
+    for kw in (dict(law="iso15066"), dict(lookahead=True)):
+        s = GovernorSettings(**kw)
+        assert s.ease_lead == pytest.approx(s.controller_reaction_s + s.transport_latency_s)
+        assert s.ease_rate_percent_per_s == pytest.approx(100.0 / s.stop_time_s)   # 250 %/s, below 400
+    assert GovernorSettings(law="iso15066", ease_lead_s=0.0).ease_lead == 0.0
+    with pytest.raises(ConfigError, match="ease_lead_s"):
+        GovernorSettings(ease_lead_s=-1.0)
+
+
+@pytest.mark.parametrize("lead_s", [0.0, 0.5])
+def test_easing_with_a_lead_reaches_zero_in_run_mode_before_the_law_stops(lead_s):
+    """Approaching at 0.5 m/s: with a 0.5 s lead the override reaches 0 as *run at 0 %* about
+    lead x speed before the law's stop (so a robot that acts 0.5 s late is at rest when the stop
+    comes); the stop itself still comes exactly where the law says. Without a lead, no run at 0 %."""
+    s = GovernorSettings(accel_percent_per_s=math.inf, restart_hold_s=0.0, ease_lead_s=lead_s)
+    f = Feed(Governor(s))
+    f.sep(1.0)
+    d = 1.0
+    run_zero_at = stop_at = None
+    while stop_at is None:
+        f.step(5)
+        d -= 0.5 * 0.005
+        c = f.sep(d)
+        law = lasota_override_percent(d, f.gov.lasota)
+        assert c.override_percent <= law + 1e-12 and c.law_override_percent == pytest.approx(law)
+        if c.mode == pb.SpeedCommand.STOP:
+            stop_at = d
+            assert law == 0.0, "only the law stops"
+        elif c.override_percent == 0.0 and run_zero_at is None:
+            run_zero_at = d
+            assert c.state == "SLOW" and law > 0 and "easing to rest" in c.reason
+    assert stop_at == pytest.approx(s.d_stop_m, abs=0.003)
+    if lead_s == 0.0:
+        assert run_zero_at is None
+    else:
+        assert run_zero_at is not None and run_zero_at - stop_at == pytest.approx(0.5 * lead_s, abs=0.02)
+
+
 # ---------------------------------------------------------------- fault classes
 def test_invalid_stale_penetrating_nan_stop_in_the_same_cycle():
     f = Feed(paper_gov())

@@ -33,6 +33,7 @@ events = st.lists(st.tuples(st.sampled_from(KINDS), st.floats(0.5, 20.0), st.flo
 comfort = st.fixed_dictionaries({
     "accel_percent_per_s": st.sampled_from([math.inf, 50.0, 400.0, 5000.0]),
     "decel_percent_per_s": st.sampled_from([math.inf, 50.0, 400.0]),
+    "ease_lead_s": st.sampled_from([math.nan, 0.0, 0.5]),
     "restart_hold_s": st.sampled_from([0.0, 0.02, 0.5]),
     "restart_hysteresis_m": st.sampled_from([0.0, 0.02]),
     "gamma": st.sampled_from([0.3, 1.0, 3.0]),
@@ -96,8 +97,9 @@ def test_lasota_never_above_the_law_and_stops_at_once(evs, kw):
 
     def check(cmd, kind, d):
         assert 0.0 <= cmd.override_percent <= 100.0
-        if cmd.mode == pb.SpeedCommand.RUN:
-            assert cmd.override_percent > 0
+        if cmd.mode == pb.SpeedCommand.RUN and cmd.override_percent == 0.0:
+            # run at 0 %: only the easing (a lead) does that, never where the law says stop
+            assert gov.settings.ease_lead > 0 and cmd.law_override_percent > 0 and cmd.state == "SLOW"
         if kind in FAULT_OF:
             assert (cmd.override_percent, cmd.mode, cmd.state) == (0.0, STOP, "FAULT")
             assert cmd.fault in (FAULT_OF[kind], gov.fault)

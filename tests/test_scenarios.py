@@ -215,9 +215,13 @@ def test_program_clock_tracks_the_phase_and_speed():
 # ------------------------------------------------------------------ truth from a synthetic recording
 
 def _synthetic_run(tmp_path, script: ArmScript, *, t_slow_s: float, stop_s: float, resume_s: float,
-                   duration_s: float = 6.0, start_tau_s: float = 1.4):
+                   duration_s: float = 6.0, start_tau_s: float = 1.4, eased_delay_s: float | None = None):
     """A recording whose robot runs at full speed, is told to stop at t_slow_s, decelerates
-    linearly to rest in stop_s, and moves again from resume_s (script time)."""
+    linearly to rest in stop_s, and moves again from resume_s (script time).
+
+    ``eased_delay_s``: instead of a stop frame at t_slow_s, the override written ramps from 100
+    to 0 % in run mode over stop_s from t_slow_s, the robot follows it that much later, and the
+    stop frame comes once it is at rest."""
     from cellguard.recording import McapBusWriter
     from cellguard.streams import key
     from cellguard.v1 import messages_pb2 as pb
@@ -230,17 +234,23 @@ def _synthetic_run(tmp_path, script: ArmScript, *, t_slow_s: float, stop_s: floa
     with open(rec, "wb") as fh:
         w = McapBusWriter(fh)
         tau, f = start_tau_s, 1.0
+        lag = eased_delay_s or 0.0
         for i in range(int((duration_s + 1.0) / 0.008)):
             t = -1.0 + i * 0.008
-            f = 1.0 if t < t_slow_s else (max(0.0, 1.0 - (t - t_slow_s) / stop_s) if t < resume_s else
-                                          min(1.0, (t - resume_s) / 0.4))
+            f = 1.0 if t < t_slow_s + lag else (max(0.0, 1.0 - (t - t_slow_s - lag) / stop_s) if t < resume_s else
+                                                min(1.0, (t - resume_s) / 0.4))
             tau += f * 0.008
             ns = t0_ns + int(t * 1e9)
             js = pb.JointSample(positions_rad=tr.position_rad(tau).tolist(), controller_seq=i + 1, received_ns=ns)
             js.header.stamp_ns = ns
             w.write(key("cell1", "irb120", "joints/raw"), js.SerializeToString(), log_time_ns=ns, publish_time_ns=ns)
-            stopped = t_slow_s <= t < resume_s
-            a = pb.Actuation(actuated_stamp_ns=ns, override_percent=0.0 if stopped else 100.0,
+            if eased_delay_s is None:
+                stopped = t_slow_s <= t < resume_s
+                written = 0.0 if stopped else 100.0
+            else:
+                stopped = t_slow_s + lag + stop_s + 0.05 <= t < resume_s
+                written = 100.0 if not t_slow_s <= t < resume_s else max(0.0, 100.0 * (1 - (t - t_slow_s) / stop_s))
+            a = pb.Actuation(actuated_stamp_ns=ns, override_percent=0.0 if stopped else written,
                              mode=pb.SpeedCommand.STOP if stopped else pb.SpeedCommand.RUN)
             w.write(key("cell1", "irb120", "actuation"), a.SerializeToString(), log_time_ns=ns, publish_time_ns=ns)
         w.finish()
@@ -272,7 +282,32 @@ def test_truth_measures_stop_resume_and_cycle_time(tmp_path):
     assert t["cycle_time_lost"] == pytest.approx(lost, abs=0.06)
     assert t["peak_decel_mps2"] > 3.0                # ~1 m/s to 0 in 0.1 s (smoothed over 56 ms)
     assert t["window_peak_decel_mps2"] >= t["peak_decel_mps2"]   # the stop is within the window
+    # the stop frame acts at once and finds the tool at full speed
+    assert t["stop_command_t_s"] == pytest.approx(0.5, abs=0.01) and t["stop_acts_t_s"] == t["stop_command_t_s"]
+    assert t["stop_command_tool_speed_mps"] > 0.2
     assert (run / "series.npz").exists()
+
+
+def test_truth_measures_a_stop_the_override_prepared_from_when_it_acts(tmp_path):
+    """The override ramps down in run mode, the robot follows 0.4 s later (the reaction delay
+    of run.json), the stop frame finds it at rest: the stop is measured from when it acts, not
+    from the slow-down (the program running on at full speed before it is not the stop)."""
+    from cellguard.scenarios.truth import evaluate_run
+
+    far = ArmScript.from_dict({"start_m": [2.0, 0.0, 0.4], "reach_dir": [-1, 0, 0],
+                               "moves": [{"label": "approach", "to_m": [1.8, 0, 0.4]}, {"label": "hold", "hold_s": 2.0},
+                                         {"label": "withdraw", "to_m": [2.0, 0, 0.4]}]})
+    hard = evaluate_run(_synthetic_run(tmp_path / "hard", far, t_slow_s=0.5, stop_s=0.1, resume_s=5.0),
+                        prefer_cad=False)
+    t = evaluate_run(_synthetic_run(tmp_path / "eased", far, t_slow_s=0.1, stop_s=0.4, resume_s=5.0,
+                                    eased_delay_s=0.4), prefer_cad=False)
+    assert hard["stop_command_tool_speed_mps"] > 0.2                    # the robot moves at 0.5 s
+    assert t["slowdown_t_s"] == pytest.approx(0.1, abs=0.02)              # 1 point below 100 %
+    assert t["stop_acts_t_s"] == pytest.approx(t["slowdown_t_s"] + 0.4)   # + the reaction delay
+    assert t["stop_command_t_s"] == pytest.approx(0.95, abs=0.02)       # at rest by then
+    assert t["stop_command_tool_speed_mps"] < 0.01
+    # (the program's own blends, slowed down, still count within the stop)
+    assert t["peak_decel_mps2"] < hard["peak_decel_mps2"]
 
 
 def test_truth_sees_contact_when_the_robot_runs_into_the_hand(tmp_path):
@@ -345,7 +380,8 @@ def test_findings_name_the_paper_law_contacts_and_check_the_targets():
         return {"info": {"hand_speed_mps": v, "reaction_delay_ms": 400.0, "target": "tool", "direction": "head_on"},
                 "laws": {law: {"status": "ran", "contact": c, "min_separation_m": 0.0 if c else 0.05,
                                "stop_distance_m": 0.2, "cycle_time_lost": 0.3, "contact_robot_moving": c,
-                               "peak_decel_mps2": 12.0 if c else 2.0, "peak_jerk_mps3": 300.0}
+                               "peak_decel_mps2": 12.0 if c else 2.0, "peak_jerk_mps3": 300.0,
+                               "stop_command_tool_speed_mps": 0.9 if c else 0.01}
                          for law, c in contacts.items()}}
 
     data = {"laws": ["lasota", "lasota_lookahead", "iso15066"], "scenarios": {
@@ -357,9 +393,11 @@ def test_findings_name_the_paper_law_contacts_and_check_the_targets():
     assert f["targets"]["lasota_lookahead"]["no_contact_at_2.0_mps"] is False
     assert f["targets"]["iso15066"]["no_contact_at_2.0_mps"] is True
     assert f["stops"]["lasota"] == {"runs_with_a_stop": 2, "peak_decel_mps2_median": 7.0, "peak_decel_mps2_max": 12.0,
-                                    "peak_jerk_mps3_median": 300.0}
+                                    "peak_jerk_mps3_median": 300.0, "stop_commands": 2,
+                                    "stop_command_tool_speed_mps_median": 0.455, "stop_commands_near_rest": 1}
     md = markdown(data)
     assert "- iso15066: 2 stops; peak deceleration median 2.0, max 2.0 m/s^2" in md
+    assert "tool speed at the stop frame median 0.01 m/s, near rest in 2 of 2" in md
     assert "| fast | **CONTACT** / 0 mm / 200 mm / 30 % |" in md
     assert "- fast: hand 2.0 m/s" in md
 

@@ -22,6 +22,17 @@ one per timer tick while an input is missing) is, in order:
    re-acceleration limit, and the restart hold (after a stop, the separation must stay above
    the stop threshold plus a hysteresis for ``restart_hold_s``). So no ramp ever makes the
    override higher than the law allows at that instant, and no ramp delays a stop.
+
+Gentle stops. A speed command acts on the robot only after the controller's reaction (300-500
+ms); a stop command acts at once (StopMove), as hard as the controller brakes. So that the
+stop finds the robot near rest, the anticipated deceleration looks ahead by that delay
+(``ease_lead_s``, by default controller reaction + transport when look-ahead or iso15066 covers
+the reaction time): where the measured separation keeps shrinking at its present rate, the
+override comes down along a ramp the robot can follow (100 % in ``stop_time_s``) early enough
+to reach 0 when the law will. An override the easing alone brings to 0 goes out as *run at
+0 %*, not as a stop; only the law (or the hold after its stop) sends the stop. Where the person
+moves too fast or appears too late for that (about speed x 1 s beyond the stop point at a
+500 ms reaction), the law's stop comes first, at once, as before: safety before comfort.
 """
 
 from __future__ import annotations
@@ -42,6 +53,7 @@ from cellguard_governor.settings import GovernorSettings
 STOP = pb.SpeedCommand.STOP
 RUN = pb.SpeedCommand.RUN
 STATES = ("INIT", "RUN", "SLOW", "STOP", "FAULT")
+EASE_STEPS = (0.0, 0.25, 0.5, 0.75, 1.0)   # fractions of the easing time sampled by the anticipation
 
 
 class Fault(Exception):
@@ -134,6 +146,8 @@ class Governor:
         self.clear_since_ns = 0
         self._d_hist: deque = deque(maxlen=32)
         self._inflight = _WindowMax(int(s.reaction_time_s * 1e9))
+        self._ease_lead_s = s.ease_lead
+        self._ease_rate = s.ease_rate_percent_per_s
         self.counters: dict[str, int] = {}
 
     # ------------------------------------------------------------------ inputs
@@ -442,17 +456,22 @@ class Governor:
         # 4. comfort: each step can only lower the override
         out = law
         reason = ""
-        # anticipated deceleration: where the separation shrinks at rate ddot, the override
-        # stays below law(d + ddot tau) + decel tau so that it never has to fall faster
-        ddot = self._separation_rate(now, d_used)
-        if ddot < 0 and math.isfinite(s.decel_percent_per_s) and out > 0:
-            t_ease = 100.0 / s.decel_percent_per_s
-            for k in (0.25, 0.5, 0.75, 1.0):
+        # anticipated deceleration: where the measured separation shrinks at rate ddot, the
+        # override stays below law(d + ddot (lead + tau)) + rate tau, so that it never has to
+        # fall faster than ``rate``; with a lead (the delay before a command acts) the override
+        # path brings the robot near rest by the time the law calls for the stop.
+        lead, rate = self._ease_lead_s, self._ease_rate
+        eased = False
+        ddot = max(self._separation_rate(now, d_meas), -self._motion_bound_mps())
+        if ddot < 0 and math.isfinite(rate) and out > 0:
+            t_ease = 100.0 / rate
+            for k in EASE_STEPS:
                 tau = t_ease * k
-                cap = law_at(d_used + ddot * tau) + s.decel_percent_per_s * tau
+                cap = law_at(d_used + ddot * (lead + tau)) + rate * tau
                 if cap < out:
                     out = cap
-                    reason = "easing down"
+                    eased = True
+                    reason = "easing to rest ahead of the stop" if lead > 0 else "easing down"
         # restart hold after a stop or a fault (_fault sets holding too)
         if law <= 0.0:
             self.holding = True
@@ -481,10 +500,13 @@ class Governor:
         self.last_valid_ns = now
         if self.latched:
             return self._fault(cmd, None, now)
-        return self._emit(cmd, out, d_used, d_meas, reason, now)
+        # Only the law (or the hold after its stop) stops the robot at once; an override the
+        # easing brought to 0 goes out as run at 0 %, which the robot follows along its ramp.
+        stop_now = law <= 0.0 or self.holding or not eased
+        return self._emit(cmd, out, d_used, d_meas, reason, now, stop_now=stop_now)
 
     def _separation_rate(self, now: int, d: float) -> float:
-        """Rate of change of the separation used (m/s) over >= 20 ms, 0 if unknown."""
+        """Rate of change of the measured separation (m/s) over >= 20 ms, 0 if unknown."""
         h = self._d_hist
         h.append((now, d))
         while len(h) > 2 and now - h[1][0] >= 20_000_000:
@@ -499,12 +521,16 @@ class Governor:
         return pb.SpeedCommand(distance_m=math.nan, measured_distance_m=math.nan, protective_distance_m=math.nan,
                                law_override_percent=0.0, trigger=trigger)
 
-    def _emit(self, cmd, out: float, d_used: float, d_meas: float, why: str, now: int) -> pb.SpeedCommand:
-        s = self.settings
+    def _emit(self, cmd, out: float, d_used: float, d_meas: float, why: str, now: int, *,
+              stop_now: bool = True) -> pb.SpeedCommand:
         cmd.override_percent = out
         pred = f" (predicted {d_used * 1000:.0f} mm)" if d_used != d_meas else ""
         sep_txt = f"separation {d_meas * 1000:.0f} mm{pred}"
-        if out <= 0.0:
+        if out <= 0.0 and not stop_now:
+            cmd.override_percent = 0.0
+            cmd.mode = RUN
+            self._set("SLOW", f"{sep_txt}: {why} (override 0 %, law allows {cmd.law_override_percent:.0f} %)")
+        elif out <= 0.0:
             cmd.override_percent = 0.0
             cmd.mode = STOP
             if why:

@@ -51,6 +51,7 @@ class GovernorSettings:
     # ---- comfort (never above the law)
     accel_percent_per_s: float = 400.0   # re-acceleration limit (inf: none)
     decel_percent_per_s: float = 400.0   # anticipated deceleration rate when the separation shrinks (inf: none)
+    ease_lead_s: float = math.nan        # easing to rest ahead of the stop; NaN: the command's own delay (below)
     restart_hysteresis_m: float = 0.02
     restart_hold_s: float = 0.5
     # ---- fail-safe
@@ -83,6 +84,8 @@ class GovernorSettings:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name} {v}: must be finite and >= 0")
+        if not (math.isnan(self.ease_lead_s) or 0 <= self.ease_lead_s <= 5):
+            raise ConfigError(f"ease_lead_s {self.ease_lead_s}: must be within [0, 5] s (NaN: default)")
         for name in ("accel_percent_per_s", "decel_percent_per_s"):
             v = getattr(self, name)
             if not v > 0:
@@ -141,6 +144,24 @@ class GovernorSettings:
         if not math.isnan(self.lookahead_horizon_s):
             return self.lookahead_horizon_s
         return self.reaction_time_s + (self.stop_time_s if self.law == "lasota" else 0.0)
+
+    @property
+    def ease_lead(self) -> float:
+        """How far ahead the easing looks, seconds: by default the delay before a speed command
+        acts on the robot (controller reaction + transport) when this configuration covers the
+        reaction time (look-ahead or iso15066), so that the override path has brought the robot
+        near rest when the law calls for the stop; 0 for the paper's law as published."""
+        if not math.isnan(self.ease_lead_s):
+            return self.ease_lead_s
+        return self.controller_reaction_s + self.transport_latency_s if self.needs_robot_state else 0.0
+
+    @property
+    def ease_rate_percent_per_s(self) -> float:
+        """The easing's deceleration: decel_percent_per_s, and with a lead no faster than the
+        robot's own stop from full speed (100 % in stop_time_s), which the robot can follow."""
+        if self.ease_lead > 0 and self.stop_time_s > 0:
+            return min(self.decel_percent_per_s, 100.0 / self.stop_time_s)
+        return self.decel_percent_per_s
 
     def iso(self) -> IsoParams:
         fixed = self.human_speed_mps if self.human_speed == "fixed" else math.nan

@@ -18,6 +18,7 @@ import numpy as np
 TABLE_COLUMNS = ("contact", "min_separation_m", "stop_distance_m", "cycle_time_lost")
 ISO_LAW = "iso15066"
 LOOKAHEAD_LAW = "lasota_lookahead"
+GENTLE_STOP_TOOL_MPS = 0.05   # a stop frame finding the tool at most this fast: the override had slowed it
 PAPER_LAW = "lasota"
 
 
@@ -107,14 +108,17 @@ def findings(data: dict) -> dict:
         }
     out["stops"] = {}
     for law in data["laws"]:
-        decel = [t["peak_decel_mps2"] for e in data["scenarios"].values()
-                 if (t := e["laws"].get(law, {})).get("status") == "ran" and t.get("peak_decel_mps2") is not None]
-        jerk = [t["peak_jerk_mps3"] for e in data["scenarios"].values()
-                if (t := e["laws"].get(law, {})).get("status") == "ran" and t.get("peak_jerk_mps3") is not None]
+        def ran(key, _law=law):
+            return [t[key] for e in data["scenarios"].values()
+                    if (t := e["laws"].get(_law, {})).get("status") == "ran" and t.get(key) is not None]
+        decel, jerk, v_stop = ran("peak_decel_mps2"), ran("peak_jerk_mps3"), ran("stop_command_tool_speed_mps")
         out["stops"][law] = {"runs_with_a_stop": len(decel),
                              "peak_decel_mps2_median": float(np.median(decel)) if decel else None,
                              "peak_decel_mps2_max": max(decel) if decel else None,
-                             "peak_jerk_mps3_median": float(np.median(jerk)) if jerk else None}
+                             "peak_jerk_mps3_median": float(np.median(jerk)) if jerk else None,
+                             "stop_commands": len(v_stop),
+                             "stop_command_tool_speed_mps_median": float(np.median(v_stop)) if v_stop else None,
+                             "stop_commands_near_rest": sum(v <= GENTLE_STOP_TOOL_MPS for v in v_stop)}
     return out
 
 
@@ -167,16 +171,21 @@ def markdown(data: dict, meta: dict | None = None) -> str:
                      + f"; no contact at 2.0 m/s: {t['no_contact_at_2.0_mps']}"
                      + (f" (contacts: {', '.join(t['contacts_at_2.0_mps'])})" if t["contacts_at_2.0_mps"] else ""))
     lines += ["", "## The stops", "",
-              "Peak tool deceleration and jerk from the first slow-down to standstill (the program's own "
+              "Peak tool deceleration and jerk from when the stop acts on the robot (the first stop frame, "
+              "or the first lowered override plus the reaction delay) to standstill (the program's own "
               "blends reach about 16 m/s^2 at 50 % program speed; a stop at once from full speed, RAPID "
-              "StopMove in the emulator, about 11-14 m/s^2):", ""]
+              "StopMove in the emulator, about 11-14 m/s^2), and the tool's speed when the stop frame came "
+              f"(near rest: at most {GENTLE_STOP_TOOL_MPS} m/s, the override had already slowed the robot):", ""]
     for law, st in f["stops"].items():
         if not st["runs_with_a_stop"]:
             lines.append(f"- {law}: no stop")
             continue
+        v_med = st.get("stop_command_tool_speed_mps_median")
         lines.append(f"- {law}: {st['runs_with_a_stop']} stops; peak deceleration median "
                      f"{st['peak_decel_mps2_median']:.1f}, max {st['peak_decel_mps2_max']:.1f} m/s^2; peak jerk "
-                     f"median {st['peak_jerk_mps3_median']:.0f} m/s^3")
+                     f"median {st['peak_jerk_mps3_median']:.0f} m/s^3; tool speed at the stop frame median "
+                     + (f"{v_med:.2f} m/s, near rest in {st['stop_commands_near_rest']} of {st['stop_commands']}"
+                        if v_med is not None else "- (no stop frame)"))
     lines.append("")
     return "\n".join(lines)
 

@@ -24,10 +24,16 @@ Measures (all in the scenario window: script time 0 to the end of the recording)
   held (joints unchanged for 3 frames while the override written is 0: a dwell of the
   program at full override is not a stop); ``stop_time_s`` and ``stop_distance_m`` (tool path
   length) between the two;
-- ``peak_decel_mps2`` and ``peak_jerk_mps3`` of the tool (flange) during the stop (first
-  slow-down to standstill, or to the end without one): positions resampled to a uniform 8 ms
-  grid, Savitzky-Golay derivatives over 7 samples (56 ms), order 3; ``window_peak_*`` the same
-  over the whole window (there the program's own blends dominate);
+- ``peak_decel_mps2`` and ``peak_jerk_mps3`` of the tool (flange) during the stop, from when
+  it acts on the robot (``stop_acts_t_s``: the first stop frame, which StopMove obeys at once,
+  or the slow-down plus the reaction delay, whichever is first) to standstill (or to the end
+  without one): positions resampled to a uniform 8 ms grid, Savitzky-Golay derivatives over 7
+  samples (56 ms), order 3; ``window_peak_*`` the same over the whole window (there the
+  program's own blends dominate);
+- ``stop_command_tool_speed_mps``: the tool's speed when the first stop frame after the
+  slow-down came (``stop_command_t_s``); StopMove brakes from there as hard as the controller
+  does, so this is the figure of a gentle stop (0: the override had already brought the robot
+  to rest; null: no stop frame);
 - ``time_stopped_s`` (held, as above); ``time_to_resume_s``: from the start of the withdrawal
   to the robot moving again (0 if it was not held then; null if it did not move again before
   the end);
@@ -264,10 +270,24 @@ def evaluate_run(run_dir: str | os.PathLike, *, prefer_cad: bool = True) -> dict
     gw = grid >= 0.0
     out["window_peak_decel_mps2"] = float(max(0.0, -np.min(a_tan[gw]))) if gw.any() else None
     out["window_peak_jerk_mps3"] = float(np.max(jerk[gw])) if gw.any() else None
+    # The stop acts on the robot from the first stop frame at once (StopMove) or from a
+    # lowered override after the reaction delay, whichever comes first; before that the robot
+    # still runs its program at the old speed, whose own blends are not the stop's.
     out["peak_decel_mps2"] = out["peak_jerk_mps3"] = None
+    out["stop_command_t_s"] = out["stop_command_tool_speed_mps"] = out["stop_acts_t_s"] = None
     if t_slow is not None:
         t_end = out["standstill_t_s"] if out["standstill_t_s"] is not None else float(grid[-1])
-        gs = (grid >= t_slow) & (grid <= t_end)
+        first_stop = np.flatnonzero((ta >= t_slow) & stop)
+        t_stop_cmd = float(ta[first_stop[0]]) if first_stop.size else None
+        t_acts = t_slow + float(run["scenario"]["reaction_delay_ms"]) * 1e-3
+        if t_stop_cmd is not None:
+            t_acts = min(t_acts, t_stop_cmd)
+            # Gentleness in one figure: the tool's speed when StopMove came (0: the override
+            # path had already brought the robot to rest).
+            out["stop_command_t_s"] = t_stop_cmd
+            out["stop_command_tool_speed_mps"] = speed_at(t_stop_cmd)
+        out["stop_acts_t_s"] = t_acts
+        gs = (grid >= t_acts) & (grid <= max(t_end, t_acts))
         if gs.any():
             out["peak_decel_mps2"] = float(max(0.0, -np.min(a_tan[gs])))
             out["peak_jerk_mps3"] = float(np.max(jerk[gs]))

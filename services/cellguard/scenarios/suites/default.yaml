@@ -42,7 +42,7 @@ run:
 
 subsets:
   ci: ["approach_tool_head_on_1.6mps_400ms"]
-  # The benchmark's default (`make bench`): 22 of the 165 scenarios, each under every law.
+  # The benchmark's default (`make bench`): 24 of the 167 scenarios, each under every law.
   default:
     - "approach_tool_head_on_[12].*mps_400ms"
     - "approach_forearm_head_on_[12].*mps_400ms"
@@ -58,6 +58,7 @@ subsets:
     - "hold_in_slow_zone"
     - "dropout_*"
     - "sensor_swap_*"
+    - "steady_walk_in_*"
 
 scenarios:
   - name: "approach_{target}_{direction}_{hand_speed_mps}mps_{reaction_delay_ms}ms"
@@ -113,3 +114,16 @@ scenarios:
     direction: head_on
     hand_speed_mps: 1.0
     swap: {at_s: -0.3, overlap_s: 0.2, offset_m: [0.01, 0.0, 0.0]}
+
+  - name: "steady_walk_in_{target}_{hand_speed_mps}mps_{reaction_delay_ms}ms"
+    kind: approach
+    description: >
+      a person walking in steadily at the hand's speed (not 1.6 m/s) and reaching on: a stop the
+      override can prepare, since the approach starts well beyond speed x (reaction + ramp);
+      the gentle-stop case (tool speed when the stop frame comes)
+    direction: head_on
+    plan: {walk_speed_mps: 0.5}
+    matrix:
+      target: [tool, forearm]
+      hand_speed_mps: [0.5]
+      reaction_delay_ms: [500]
