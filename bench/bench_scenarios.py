@@ -1,6 +1,6 @@
 """Closed-loop safety scenarios: the suite under every speed law (``make bench``).
 
-Runs the default suite's ``default`` subset (22 scenarios, listed in
+Runs the default suite's ``default`` subset (24 scenarios, listed in
 services/cellguard/scenarios/suites/default.yaml) under each law of the suite, one whole cell
 at a time, and writes ``scenarios.json`` and ``scenarios.md`` here; the runs, recordings and
 plots go to ``scenarios_runs/`` next to them. Environment:

@@ -1,7 +1,6 @@
 """The report: streamed latency statistics, hops, normal-model quantiles, figures (no bus)."""
 
 import json
-import os
 
 import numpy as np
 import pytest
@@ -185,3 +184,32 @@ def test_report_command_refuses_a_missing_file(tmp_path):
     with pytest.raises(SystemExit) as exc:
         main([str(tmp_path / "nope.mcap")])
     assert exc.value.code == 2
+
+
+@pytest.mark.parametrize("damage", ["summary", "cut"])
+def test_a_damaged_recording_is_read_up_to_the_damage(tmp_path, capsys, damage):
+    """A recording whose index cannot be read (a summary overwritten, as seen when a file was
+    read while its writer was still finishing it) or that is cut short (its writer killed) is
+    read from the start: every whole message before the damage, and it is said."""
+    from cellguard.report import iter_recording
+
+    path = tmp_path / "recording.mcap"
+    write_recording(path, [1.0] * 20000)   # several chunks
+    whole = sum(1 for _ in iter_recording(str(path)))
+    data = bytearray(path.read_bytes())
+    if damage == "summary":      # the footer's summary_start points into garbage
+        data[-8 - 29 + 9:-8 - 29 + 17] = (len(data) - 40).to_bytes(8, "little")
+        for i in range(len(data) - 40, len(data) - 37):
+            data[i] = 0xFF
+    else:
+        data = data[: len(data) // 2]
+    path.write_bytes(bytes(data))
+    got = [m for m in iter_recording(str(path))]
+    err = capsys.readouterr().err
+    assert "index unreadable" in err and str(path) in err
+    if damage == "summary":
+        assert len(got) == whole
+    else:
+        assert 0.3 * whole < len(got) < whole
+        assert "cut record" in err
+    assert all(stream in ("actuation", "speed_cmd") for stream, *_ in got)

@@ -427,3 +427,24 @@ def test_truth_counts_a_hand_running_into_the_robot_at_rest_apart(tmp_path):
     t = evaluate_run(run, prefer_cad=False)
     assert t["min_separation_m"] == 0.0
     assert t["contact"] is False and t["touch_robot_at_rest"] is True
+
+
+def test_the_runner_waits_for_the_cells_services_before_reading_the_recording(tmp_path):
+    """After cellguard up has gone (a hung launcher is killed), its services may still be
+    finishing (the recorder its file): the runner waits for them, and kills what is left."""
+    import subprocess
+    import time
+
+    from cellguard.scenarios.runner import _alive, _wait_for_services
+
+    quick = subprocess.Popen(["sh", "-c", "sleep 0.3"])
+    stuck = subprocess.Popen(["sleep", "30"])
+    pids = tmp_path / "pids.json"
+    pids.write_text(json.dumps({"recorder": quick.pid, "governor": stuck.pid}))
+    t0 = time.monotonic()
+    _wait_for_services(pids, timeout_s=1.0)
+    waited = time.monotonic() - t0
+    assert stuck.wait(5) == -9 and quick.poll() == 0          # the stuck one was killed
+    assert waited >= 0.3                                        # not before the quick one was done
+    assert not _alive(stuck.pid)
+    _wait_for_services(tmp_path / "missing.json")             # no pids file: nothing to wait for

@@ -19,7 +19,10 @@ import sys
 from collections import Counter
 
 import numpy as np
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
+from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
 
 from cellguard.latency import StreamingLatency, summarize_ms  # noqa: F401  (summarize_ms: public re-export)
 from cellguard.streams import message_type, split_key
@@ -76,11 +79,37 @@ def hops_ms(actuation: pb.Actuation) -> dict[str, float] | None:
     return out
 
 
+def _messages(fh, path: str, log_time_order: bool):
+    """(schema, channel, message) of an MCAP file: through its index, or, when the summary
+    cannot be read (a file cut short by a crash, or still being finished), by reading it from
+    the start, up to the last whole record (said on stderr; nothing before it is lost)."""
+    reader = make_reader(fh)
+    try:
+        reader.get_summary()
+    except (McapError, ValueError, OSError) as exc:
+        print(f"cellguard: {path}: index unreadable ({type(exc).__name__}: {exc}); reading it from the start",
+              file=sys.stderr)
+        fh.seek(0)
+        schemas, channels = {}, {}
+        try:
+            for rec in StreamReader(fh).records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Message) and rec.channel_id in channels:
+                    ch = channels[rec.channel_id]
+                    yield schemas.get(ch.schema_id), ch, rec
+        except (McapError, ValueError, EOFError) as exc:
+            print(f"cellguard: {path}: stops in a cut record ({type(exc).__name__}); read up to it", file=sys.stderr)
+        return
+    yield from reader.iter_messages(log_time_order=log_time_order)
+
+
 def iter_recording(path: str, streams=None, *, log_time_order: bool = False):
     """Yield (stream, topic, message, log_time_ns) for every decodable message."""
     with open(path, "rb") as fh:
-        reader = make_reader(fh)
-        for _schema, channel, message in reader.iter_messages(log_time_order=log_time_order):
+        for _schema, channel, message in _messages(fh, path, log_time_order):
             try:
                 _, _, stream = split_key(channel.topic)
             except ValueError:

@@ -76,7 +76,13 @@ def run_selection(suite, scenarios, laws, out: Path, *, plots: bool = True, resu
                     continue
             rec = run_scenario(sc, suite, law, run_dir, log=log)
             if rec["status"] == "ran":
-                t = evaluate_run(run_dir)
+                try:
+                    t = evaluate_run(run_dir)
+                except Exception as exc:   # one unreadable run must not end the suite
+                    t = {"status": "error", "reason": f"evaluation failed: {type(exc).__name__}: {exc}"}
+                    (run_dir / "truth.json").write_text(json.dumps({"scenario": sc.name, "law": law, **t}, indent=2))
+                    log(f"  {t['reason']}")
+                    continue
                 log(f"  contact {t.get('contact')}, min separation {t.get('min_separation_m', float('nan')):.3f} m, "
                     f"stop distance {t.get('stop_distance_m')}, cycle time lost {t.get('cycle_time_lost')}")
             else:

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import collections
 import json
-import math
 import os
 import shutil
 import signal
@@ -39,6 +38,7 @@ from cellguard.scenarios.plan import Program, plan_approach
 from cellguard.scenarios.suite import Scenario, Suite
 
 STOP_TIMEOUT_S = 90.0
+SERVICES_EXIT_S = 20.0     # after cellguard up has gone, its services must be gone too (recording whole)
 
 
 def free_port() -> int:
@@ -390,6 +390,7 @@ def _run_once(scenario: Scenario, suite: Suite, law: str, out_dir: str | os.Path
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
+        _wait_for_services(cell_dir / "pids.json")
         for p in extra_procs:
             try:
                 p.wait(20)
@@ -410,6 +411,38 @@ def _run_once(scenario: Scenario, suite: Suite, law: str, out_dir: str | os.Path
         record["recording"] = str(cell_dir / "recording.mcap")
         (out / "run.json").write_text(json.dumps(record, indent=2, default=str))
     return record
+
+
+def _wait_for_services(pids_path: Path, timeout_s: float = SERVICES_EXIT_S) -> None:
+    """Wait until the services ``cellguard up`` started (its ``pids.json``) have exited: after
+    a hung launcher is killed they get SIGTERM from the kernel (parent-death signal) and the
+    recorder is still finishing its file, which must not be read before it is whole. Any left
+    after ``timeout_s`` are killed."""
+    try:
+        pids = [int(p) for p in json.loads(pids_path.read_text()).values()]
+    except (OSError, ValueError, AttributeError):
+        return
+    deadline = time.monotonic() + timeout_s
+    while pids and time.monotonic() < deadline:
+        pids = [p for p in pids if _alive(p)]
+        time.sleep(0.1)
+    for p in pids:
+        try:
+            os.kill(p, signal.SIGKILL)
+        except OSError:
+            pass
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except OSError:
+        return False
+    try:   # a zombie (exited, not yet reaped by its parent) is gone for our purpose
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
 
 
 def _connect(endpoint: str, proc: subprocess.Popen, *, timeout_s: float):
