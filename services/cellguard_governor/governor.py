@@ -148,6 +148,8 @@ class Governor:
         self._inflight = _WindowMax(int(s.reaction_time_s * 1e9))
         self._ease_lead_s = s.ease_lead
         self._ease_rate = s.ease_rate_percent_per_s
+        # without a lead, tau = 0 gives the law itself: not worth a law evaluation per decision
+        self._ease_steps = EASE_STEPS if self._ease_lead_s > 0 else EASE_STEPS[1:]
         self.counters: dict[str, int] = {}
 
     # ------------------------------------------------------------------ inputs
@@ -465,7 +467,7 @@ class Governor:
         ddot = max(self._separation_rate(now, d_meas), -self._motion_bound_mps())
         if ddot < 0 and math.isfinite(rate) and out > 0:
             t_ease = 100.0 / rate
-            for k in EASE_STEPS:
+            for k in self._ease_steps:
                 tau = t_ease * k
                 cap = law_at(d_used + ddot * (lead + tau)) + rate * tau
                 if cap < out:
