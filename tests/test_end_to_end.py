@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -62,6 +63,8 @@ def test_up_prints_the_latency_table_and_writes_files(run_dir):
     for label in ("n", "mean", "std", "p50", "p95", "p99", "p99.99", "max"):
         assert any(line.split()[:1] == [label] for line in stdout.splitlines()), label
     assert "distance" in stdout and "override" in stdout   # the live status line
+    # ... fed by its ring channels: a measured distance and latency, not the placeholders
+    assert re.search(r"distance \d+\.\d{3} m  override +\d+\.\d %.*latency p50 \d+\.\d\d p99 \d+\.\d\d ms", stdout), stdout
     for name in ("recording.mcap", "workspace.rrd", "report.json"):
         assert (out / name).stat().st_size > 0, name
 

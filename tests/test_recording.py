@@ -128,7 +128,35 @@ def test_recorder_loses_nothing_of_a_known_count(tmp_path):
             log.close()
     assert code == 0, (tmp_path / "recorder.log").read_text()
     seqs = {"human": [], "separation": []}
-    for stream, _t, msg, _log in iter_recording(str(tmp_path / "recording.mcap"), streams=set(seqs)):
+    log_after_stamp_ns = []
+    for stream, _t, msg, log_ns in iter_recording(str(tmp_path / "recording.mcap"), streams=set(seqs)):
         seqs[stream].append(msg.header.seq)
+        log_after_stamp_ns.append(log_ns - msg.header.stamp_ns)
     for stream, s in seqs.items():
         assert sorted(s) == list(range(1, n + 1)), f"{stream}: {len(s)} of {n}"
+    # The log time is the router's timestamp of the sample: after the publisher stamped it
+    # (same clock here), and not the later moment the recorder took it from its queue.
+    assert min(log_after_stamp_ns) >= 0
+    assert sorted(log_after_stamp_ns)[len(log_after_stamp_ns) // 2] < 1_000_000
+
+
+def test_log_time_is_the_samples_zenoh_timestamp_else_now():
+    import zenoh
+
+    from cellguard_recorder.main import _log_time_ns
+
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", "[]")
+    with zenoh.open(conf) as session:
+        ts = session.new_timestamp()
+
+    class Stamped:
+        timestamp = ts
+
+    class Unstamped:
+        timestamp = None
+
+    assert abs(_log_time_ns(Stamped) - ts.get_time().timestamp() * 1e9) < 2_000   # datetime: us
+    before = time.time_ns()
+    assert before <= _log_time_ns(Unstamped) <= time.time_ns()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import threading
 import time
 from typing import NamedTuple
@@ -54,7 +55,14 @@ def _flatten(obj, prefix=""):
             yield path, v
 
 
+# Zenoh's own runtime settings (its ZENOH_RUNTIME variable; a value already set wins): one
+# receive worker thread instead of two. On 2 vCPUs the second worker mostly wakes up to steal
+# the first one's task, a context switch per sample (see bench/results/cpu_cell.json).
+ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
+
+
 def open_session(bus: BusSettings) -> zenoh.Session:
+    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)   # read when the process's first session opens
     return zenoh.open(zenoh_config(bus))
 
 

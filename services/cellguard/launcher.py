@@ -21,6 +21,7 @@ import threading
 import time
 
 import numpy as np
+import zenoh
 
 from cellguard import wire
 from cellguard.bus import open_session
@@ -110,10 +111,17 @@ class Cell:
         return codes
 
 
+# The status line's fast streams wait in Zenoh ring channels (the newest N, older ones dropped
+# by Zenoh itself) and are read when the line is drawn: no Python per sample for 1,200
+# samples/s at 500 Hz. Latency percentiles come from the newest actuation records each time.
+STATUS_RINGS = {"actuation": 256, "separation": 1}
+
+
 class LiveStatus:
     """What the status line shows, fed by this process's own subscriptions."""
 
     def __init__(self):
+        self._rings = []
         self.lock = threading.Lock()
         self.latencies_ms = collections.deque(maxlen=5000)
         self.counts = collections.Counter()
@@ -121,6 +129,18 @@ class LiveStatus:
         self.override = float("nan")
         self.gov_state = "?"
         self.health: dict[str, pb.Health] = {}
+
+    def subscribe(self, session, prefix: str) -> list:
+        """Subscribe the streams the line shows under ``prefix``; the subscribers (to undeclare)."""
+        self._rings = [session.declare_subscriber(f"{prefix}/{stream}", zenoh.handlers.RingChannel(depth))
+                       for stream, depth in STATUS_RINGS.items()]
+        return self._rings + [session.declare_subscriber(f"{prefix}/health/*", self.on_sample)]
+
+    def refresh(self) -> None:
+        """Take what the ring channels hold."""
+        for ring in self._rings:
+            while (sample := ring.try_recv()) is not None:
+                self.on_sample(sample)
 
     def on_sample(self, sample):
         try:
@@ -146,6 +166,7 @@ class LiveStatus:
                     self.counts[stream_name] = msg.counters.get(counter, 0)
 
     def line(self, rates: dict) -> str:
+        self.refresh()
         with self.lock:
             lat = np.array(self.latencies_ms) if self.latencies_ms else None
             d, o, st = self.distance_m, self.override, self.gov_state
@@ -232,8 +253,7 @@ def up(argv=None) -> int:
     with open_session(bus) as session:
         # Only what the status line needs, so the launcher stays light on a 2-core machine.
         prefix = f"{KEY_PREFIX}/{args.cell}/{robot_name}"
-        subs = [session.declare_subscriber(f"{prefix}/{stream}", status.on_sample)
-                for stream in ("actuation", "separation", "health/*")]
+        subs = status.subscribe(session, prefix)
         try:
             if controller is None:
                 emu = cell.start("emulator", ["--host", "127.0.0.1", "--port", "0"] + args.emulator_arg,

@@ -2,8 +2,11 @@
 
 Behaviour: subscribes ``cellguard/@v1/<cell>/<robot>/**`` and writes every sample, unchanged,
 to ``<out>/recording.mcap`` (topic = key expression, protobuf schemas embedded, each
-service's effective configuration as a metadata record ``config/<service>``). Samples are
-queued, never dropped (the queue is unbounded; its peak is reported in health). Also writes
+service's effective configuration as a metadata record ``config/<service>``). Samples wait
+in Zenoh's own FIFO (``QUEUE_CAPACITY`` deep, no Python on Zenoh's threads) and the main
+loop takes them in batches every ``POLL_PERIOD_S``; the largest batch is ``queue_peak`` in
+health. A message's log time is the router's timestamp of the sample (when it reached the
+bus), or the time it was taken from the queue when it carries none. Also writes
 ``<out>/workspace.rrd``: the posed robot, the arm capsules, the closest-point line coloured by
 the governor's state, and distance and override as time series (at ``rerun_rate_hz``).
 With ``metrics_port`` set, serves Prometheus metrics of the cell at
@@ -18,15 +21,16 @@ closed properly.
 
 from __future__ import annotations
 
-import collections
 import os
 import sys
 import threading
 import time
 from dataclasses import dataclass
 
+import zenoh
+
 from cellguard.config import ConfigError, parse_service_args
-from cellguard.messages import MessageError, decode, now_ns
+from cellguard.messages import decode
 from cellguard.recording import McapBusWriter
 from cellguard.service import ServiceRuntime
 from cellguard.streams import KEY_PREFIX, split_key
@@ -48,17 +52,23 @@ class RecorderSettings:
             raise ConfigError(f"metrics_port {self.metrics_port}: must be within 0..65535 (0: off)")
 
 
-# The Zenoh callback thread must get the interpreter promptly while the main thread writes:
-# a callback that waits for the GIL stalls the receiving link, and publishers with
-# congestion control DROP then drop samples for this subscriber.
-GIL_SWITCH_INTERVAL_S = 0.0005
+# Samples wait in Zenoh's FIFO channel, not in a Python callback: a callback per sample took
+# the GIL on Zenoh's receive thread 2,500 times a second at 500 Hz (a quarter of the cell's CPU
+# was this recorder). The channel blocks Zenoh's receive when full, so it is deep: 2^20
+# samples is 7 min at 500 Hz, while the loop takes them every POLL_PERIOD_S.
+QUEUE_CAPACITY = 1 << 20
+POLL_PERIOD_S = 0.005
+
+
+def _log_time_ns(sample) -> int:
+    """The router's timestamp of the sample (Zenoh's HLC time since the UNIX epoch), else now."""
+    ts = sample.timestamp
+    return time.time_ns() if ts is None else ts.get_time_as_ntp64().as_nanos()
 
 
 def run(bus, settings: RecorderSettings, *, ready_event: threading.Event | None = None) -> dict:
     os.makedirs(settings.out, exist_ok=True)
     mcap_path = os.path.join(settings.out, "recording.mcap")
-    queue: collections.deque = collections.deque()
-    wake = threading.Event()
     view = None
     if settings.rerun:
         from cellguard_recorder.rerun_view import WorkspaceView
@@ -77,11 +87,8 @@ def run(bus, settings: RecorderSettings, *, ready_event: threading.Event | None 
         writer = McapBusWriter(fh)
         configs_seen: set[str] = set()
 
-        def on_sample(sample):
-            queue.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
-            wake.set()
-
-        sub = rt.session.declare_subscriber(f"{KEY_PREFIX}/{bus.cell}/{bus.robot}/**", on_sample)
+        sub = rt.session.declare_subscriber(f"{KEY_PREFIX}/{bus.cell}/{bus.robot}/**",
+                                            zenoh.handlers.FifoChannel(QUEUE_CAPACITY))
         rt.set_state("OK", f"recording to {mcap_path}")
         if ready_event is not None:
             ready_event.set()
@@ -89,11 +96,17 @@ def run(bus, settings: RecorderSettings, *, ready_event: threading.Event | None 
         last_config_query = 0.0
         want_configs = True
 
+        def take() -> list:
+            batch = []
+            while (sample := sub.try_recv()) is not None:
+                batch.append((str(sample.key_expr), sample.payload.to_bytes(), _log_time_ns(sample)))
+            return batch
+
         def drain():
             nonlocal peak, want_configs
-            peak = max(peak, len(queue))
-            while queue:
-                topic, payload, log_ns = queue.popleft()
+            batch = take()
+            peak = max(peak, len(batch))
+            for topic, payload, log_ns in batch:
                 try:
                     _, _, stream = split_key(topic)
                     msg = decode(stream, payload, source=topic)
@@ -122,8 +135,7 @@ def run(bus, settings: RecorderSettings, *, ready_event: threading.Event | None 
 
         try:
             while rt.running:
-                wake.wait(0.05)
-                wake.clear()
+                time.sleep(POLL_PERIOD_S)
                 drain()
                 if want_configs and time.monotonic() - last_config_query > 0.5:
                     # Services that started before us: ask for their configuration.
@@ -147,8 +159,8 @@ def run(bus, settings: RecorderSettings, *, ready_event: threading.Event | None 
             time.sleep(0.1)  # the last samples in flight
             drain()
         finally:
-            sub.undeclare()
             drain()
+            sub.undeclare()
             writer.metadata("recorder", {topic: str(n) for topic, n in sorted(writer.counts.items())})
             writer.finish()
             if view is not None:
@@ -164,7 +176,6 @@ def main(argv=None) -> int:
 
     cellguard.service.STOP_DEADLINE_S = None   # finishing the MCAP and RRD files takes what it takes
     bus, settings = parse_service_args("recorder", RecorderSettings, argv, description=__doc__.splitlines()[0])
-    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     try:
         run(bus, settings)
     except ConfigError as exc:
