@@ -4,8 +4,8 @@
 ``WARMUP_S + WINDOW_S``; over the window, each process of the cell (the launcher with its
 embedded router, every service, the emulator) is read from /proc: CPU time (user + system, all
 threads) as a share of one CPU, and context switches per second (all threads). Run twice in
-one go: with cellguard's Zenoh runtime setting (``cellguard.bus.ZENOH_RUNTIME``: one receive
-worker thread) and with Zenoh's default (two), so the ratio is measured, not assumed.
+one go: as cellguard runs (Zenoh's default runtime, two receive worker threads) and with one
+receive worker (``ZENOH_RUNTIME``), the alternative weighed in ``cellguard.bus``.
 
 Writes ``bench/results/cpu_cell.json``.
 """
@@ -24,7 +24,7 @@ RATE_HZ = 500.0
 WARMUP_S = 12.0
 WINDOW_S = float(os.environ.get("CELLGUARD_BENCH_CPU_WINDOW_S", "20"))
 CLK_TCK = os.sysconf("SC_CLK_TCK")
-VARIANTS = {"cellguard": None, "zenoh_default_rx2": "(rx: (worker_threads: 2))"}
+VARIANTS = {"cellguard": None, "one_rx_worker": "(rx: (worker_threads: 1))"}
 
 
 def _children(root: int) -> list[int]:
@@ -116,7 +116,7 @@ def measure(out_dir: str, zenoh_runtime: str | None) -> dict:
                           for k, v in sorted(per.items(), key=lambda kv: -kv[1]["cpu_percent_of_one"])},
             "total_cpu_percent_of_one": round(sum(v["cpu_percent_of_one"] for v in per.values()), 1),
             "total_context_switches_per_s": round(sum(v["context_switches_per_s"] for v in per.values())),
-            "window_s": round(window, 1), "zenoh_runtime": zenoh_runtime or "cellguard default",
+            "window_s": round(window, 1), "zenoh_runtime": zenoh_runtime or "Zenoh's default",
             "latency_ms_whole_run": {k: lat.get(k) for k in ("n", "mean", "p50", "p99", "max")}}
 
 
@@ -125,7 +125,7 @@ def run(results_dir: str) -> dict:
     for name, runtime in VARIANTS.items():
         out["variants"][name] = measure(os.path.join(results_dir, f"cpu_{name}"), runtime)
     base, other = (out["variants"][k]["total_cpu_percent_of_one"] for k in VARIANTS)
-    out["ratio_total_cpu_cellguard_vs_zenoh_default"] = round(base / other, 3) if other else None
+    out["ratio_total_cpu_cellguard_vs_one_rx_worker"] = round(base / other, 3) if other else None
     with open(os.path.join(results_dir, "cpu_cell.json"), "w") as fh:
         json.dump(out, fh, indent=2)
     for name, v in out["variants"].items():

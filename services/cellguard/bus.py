@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import threading
 import time
 from typing import NamedTuple
@@ -55,14 +54,13 @@ def _flatten(obj, prefix=""):
             yield path, v
 
 
-# Zenoh's own runtime settings (its ZENOH_RUNTIME variable; a value already set wins): one
-# receive worker thread instead of two. On 2 vCPUs the second worker mostly wakes up to steal
-# the first one's task, a context switch per sample (see bench/results/cpu_cell.json).
-ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
+# Zenoh's receive runtime keeps its default two worker threads. One (ZENOH_RUNTIME
+# "(rx: (worker_threads: 1))") saves a fifth of the context switches but hardly any CPU, and a
+# callback waiting for the GIL then holds up every link of the process: in one 100,000-sample
+# run at 500 Hz each, p99.99 59 ms / max 83 ms with one worker, 8.6 / 29 ms with two.
 
 
 def open_session(bus: BusSettings) -> zenoh.Session:
-    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)   # read when the process's first session opens
     return zenoh.open(zenoh_config(bus))
 
 
