@@ -308,20 +308,24 @@ def stage_gateway(a) -> None:
     inputs.handlers["controller"] = on_controller
     poll = inputs.poll
 
-    while not STOP:
-        timeout = max(0.0, last_write + HEARTBEAT_S - time.monotonic())
-        ready = poll(timeout)
-        if "speed_cmd" in ready:
-            payload, _receive_ns = inputs.take("speed_cmd")
-            cmd = pb.SpeedCommand()
-            cmd.ParseFromString(payload)
-            last_cmd, last_cmd_mono = cmd, time.monotonic()
-            write(cmd, True)
-        elif time.monotonic() - last_write >= HEARTBEAT_S:
-            write(last_cmd, False)
-    np.save(a.results, np.array(latencies, dtype=float))
-    with open(a.results + ".json", "w") as fh:
-        json.dump({"frames_written": frames, "measured": len(latencies)}, fh)
+    try:
+        while not STOP:
+            timeout = max(0.0, last_write + HEARTBEAT_S - time.monotonic())
+            ready = poll(timeout)
+            if "speed_cmd" in ready:
+                payload, _receive_ns = inputs.take("speed_cmd")
+                cmd = pb.SpeedCommand()
+                cmd.ParseFromString(payload)
+                last_cmd, last_cmd_mono = cmd, time.monotonic()
+                write(cmd, True)
+            elif time.monotonic() - last_write >= HEARTBEAT_S:
+                write(last_cmd, False)
+    except OSError as exc:   # the emulator went first at shutdown (seen: connection reset)
+        print(f"gateway stage: controller link lost: {exc}", file=sys.stderr, flush=True)
+    finally:   # what was measured is kept either way
+        np.save(a.results, np.array(latencies, dtype=float))
+        with open(a.results + ".json", "w") as fh:
+            json.dump({"frames_written": frames, "measured": len(latencies)}, fh)
 
 
 STOP = False
@@ -395,6 +399,9 @@ def run_baseline(out_dir: str, *, nagle: bool, rate_hz: float, samples: int) -> 
     flag = ["--nagle"] if nagle else []
     stage = [py, "-m", "bench.bench_baseline_tcp", "stage"]
     results = os.path.join(out_dir, "latencies.npy")
+    for stale in (results, results + ".json"):   # never report an earlier run's figures
+        if os.path.exists(stale):
+            os.remove(stale)
     try:
         emu_bin = os.path.join(os.path.dirname(py), "cellguard-controller-emulator")
         emu = start([emu_bin, "--host", "127.0.0.1", "--port", "0"], "emulator")
