@@ -54,13 +54,11 @@ def _flatten(obj, prefix=""):
             yield path, v
 
 
-# Zenoh's receive runtime keeps its default two worker threads. One (ZENOH_RUNTIME
-# "(rx: (worker_threads: 1))") saves a fifth of the context switches but hardly any CPU, and a
-# callback waiting for the GIL then holds up every link of the process: in one 100,000-sample
-# run at 500 Hz each, p99.99 59 ms / max 83 ms with one worker, 8.6 / 29 ms with two.
-
-
 def open_session(bus: BusSettings) -> zenoh.Session:
+    """A session with Zenoh's default runtime (two receive workers). One worker (ZENOH_RUNTIME
+    "(rx: (worker_threads: 1))") saves a fifth of the context switches but hardly any CPU, and
+    a callback waiting for the GIL then holds up every link of the process: one 100,000-sample
+    run at 500 Hz each, p99.99 59 ms / max 83 ms with one worker, 8.6 / 29 ms with two."""
     return zenoh.open(zenoh_config(bus))
 
 
