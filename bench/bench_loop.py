@@ -1,8 +1,9 @@
 """The whole loop, every service its own process: sensing-to-actuation latency, and the
 paper's architecture (the same stages relaying over plain TCP, Nagle off and on) in the same run.
 
-- cellguard at 500 Hz and at 960 Hz (the PhaseSpace top rate), as root with SCHED_FIFO and a
-  PM QoS CPU latency request of 0 us, and at 500 Hz once more without them: ``cellguard up`` (emulated
+- cellguard at 500 Hz and at 960 Hz (the PhaseSpace top rate), as root with SCHED_FIFO and
+  CPU 0 kept out of idle states (``TUNED_ARGS``), and at 500 Hz twice more: without either, and
+  with every CPU kept out of idle states: ``cellguard up`` (emulated
   controller, simulated person) for ``samples / rate`` seconds; the report is computed from
   its own recording. At 960 Hz it also checks for a growing backlog: the latency's median
   in the last tenth of the run against the first tenth, and the share of human samples that
@@ -34,9 +35,12 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-# As root, the loop runs the way deploy/ recommends for a compute PC: SCHED_FIFO and a PM QoS
-# CPU latency request of 0 us (`tuned`); `untuned` is the same loop with neither, for comparison.
-TUNED_ARGS = ["--rt-priority", "10", "--cpu-latency-us", "0"] if os.geteuid() == 0 else []
+# As root, the loop runs the way deploy/ recommends for a compute PC that is a VM: SCHED_FIFO,
+# and CPU 0 kept out of idle states (a CPU wake-up latency of 0 us on CPU 0 only; `tuned`).
+# `untuned` is the same loop with neither; `every_cpu_polls` asks 0 us of every CPU (the
+# tuning before: on this VM its host then stops it for ms at a time), for comparison.
+TUNED_ARGS = ["--rt-priority", "10", "--cpu-latency-us", "0", "--cpu-latency-cpus", "0"] if os.geteuid() == 0 else []
+EVERY_CPU_POLLS_ARGS = ["--rt-priority", "10", "--cpu-latency-us", "0"]
 
 
 def run_loop(out_dir: str, *, rate_hz: float, duration_s: float, rerun: bool = False, extra=()) -> dict:
@@ -108,7 +112,7 @@ def run(results_dir: str, *, samples: int = int(os.environ.get("CELLGUARD_BENCH_
     extra: dict = {}
     runs = [("cellguard_500hz", 500, TUNED_ARGS), ("cellguard_960hz", 960, TUNED_ARGS)]
     if TUNED_ARGS:
-        runs.append(("cellguard_500hz_untuned", 500, []))
+        runs += [("cellguard_500hz_untuned", 500, []), ("cellguard_500hz_every_cpu_polls", 500, EVERY_CPU_POLLS_ARGS)]
     for name, rate, extra_args in runs:
         print(f"-- {name}: {samples} samples ({samples / rate:.0f} s) {' '.join(extra_args)}", flush=True)
         out_dir = os.path.join(results_dir, name.replace("cellguard_", "loop_"))

@@ -56,3 +56,21 @@ def test_normal_start_up_is_not_cut_short():
     assert proc.returncode == 0, proc.stderr
     assert "ran" in proc.stdout
     assert "start-up hung" not in proc.stderr
+
+
+def test_start_up_objects_are_frozen_out_of_later_collections():
+    """Everything alive when start-up ends (modules, models, session) goes to the collector's
+    permanent generation: later full collections do not walk it (they took 17-56 ms in the
+    loop's services)."""
+    script = HEADER + textwrap.dedent("""
+        import gc
+        before = gc.get_freeze_count()
+        with service.ServiceRuntime("probe-startup", BusSettings(mode="peer", listen=("tcp/127.0.0.1:0",)), Settings(),
+                                    install_signals=False):
+            print("frozen", before, gc.get_freeze_count(), flush=True)
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    _, before, after = proc.stdout.split()
+    assert int(before) == 0 and int(after) > 10_000
+    assert "start-up objects frozen)" in proc.stderr

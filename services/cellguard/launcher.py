@@ -11,6 +11,7 @@ import argparse
 import collections
 import ctypes
 import json
+import logging
 import os
 import shutil
 import signal
@@ -29,6 +30,7 @@ from cellguard.config import DEFAULT_CELL, DEFAULT_ROBOT, DEFAULT_ZENOH_PORT, Bu
 from cellguard.latency import format_table
 from cellguard.messages import decode
 from cellguard.report import compute_report, sensing_to_actuation_ms, write_report
+from cellguard.service import PerCpuLatency
 from cellguard.streams import KEY_PREFIX, split_key
 from cellguard.v1 import messages_pb2 as pb
 
@@ -207,7 +209,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cpu-latency-us", type=int, default=-1,
                    help="the safety loop's services hold a PM QoS CPU wake-up latency request of this many us "
                         "(0 keeps idle CPUs out of deep sleep; Linux, root); default -1 = no request")
+    p.add_argument("--cpu-latency-cpus", type=_cpu_list, metavar="LIST",
+                   help="with --cpu-latency-us: the latency holds for these CPUs only (e.g. 0 or 0,2), set in "
+                        "sysfs for the cell's lifetime and restored after, instead of every CPU (on a VM with "
+                        "a capped host share, every vCPU polling gets the VM stopped by its host)")
     return p
+
+
+def _cpu_list(text: str) -> list[int]:
+    """``0,2``: CPU numbers that exist on this machine."""
+    try:
+        cpus = sorted({int(c) for c in text.split(",") if c.strip()})
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: a comma-separated list of CPU numbers") from None
+    present = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
+    unknown = [c for c in cpus if c not in present]
+    if not cpus or unknown:
+        raise argparse.ArgumentTypeError(f"{text!r}: CPUs {unknown or '(none)'} not on this machine (it has {present})")
+    return cpus
 
 
 def direct_links(names) -> dict[str, str]:
@@ -225,7 +244,10 @@ def direct_links(names) -> dict[str, str]:
 
 
 def up(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.cpu_latency_cpus and args.cpu_latency_us < 0:
+        parser.error("--cpu-latency-cpus needs --cpu-latency-us N (N >= 0)")
     controller = args.controller
     robot_name = args.robot
     if args.robot.startswith("tcp://"):
@@ -250,7 +272,9 @@ def up(argv=None) -> int:
     cell = Cell(out_dir)
     failed = ""
     t_start = time.monotonic()
-    with open_session(bus) as session:
+    # Per-CPU latency: set here for the whole cell; the services then make no request of their own.
+    per_cpu = PerCpuLatency(args.cpu_latency_cpus or [], args.cpu_latency_us, logging.getLogger("cellguard.up"))
+    with per_cpu, open_session(bus) as session:
         # Only what the status line needs, so the launcher stays light on a 2-core machine.
         prefix = f"{KEY_PREFIX}/{args.cell}/{robot_name}"
         subs = status.subscribe(session, prefix)
@@ -281,7 +305,7 @@ def up(argv=None) -> int:
                         if other != name:
                             bus_args += ["-e", endpoint]
                 rt = ["--rt-priority", str(args.rt_priority)] if args.rt_priority and name in LOOP_SERVICES else []
-                if args.cpu_latency_us >= 0 and name in LOOP_SERVICES:
+                if args.cpu_latency_us >= 0 and not args.cpu_latency_cpus and name in LOOP_SERVICES:
                     rt += ["--cpu-latency-us", str(args.cpu_latency_us)]
                 cell.start(name, bus_args + rt + per_service[name])
                 if name == "recorder":

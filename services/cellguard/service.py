@@ -18,6 +18,7 @@ configuration is published on ``config/<service>`` and answered to queries on th
 from __future__ import annotations
 
 import faulthandler
+import gc
 import logging
 import os
 import signal
@@ -128,6 +129,18 @@ class InputExpiry:
         self.handled_ns = expiry_ns
 
 
+def freeze_startup_heap() -> int:
+    """Collect once, then move every object alive now (modules, robot model, meshes, session)
+    into the collector's permanent generation, so no later collection walks them; objects made
+    per sample are collected as before. Measured in a running cell (gc callbacks): a full
+    collection took 29-56 ms in distance and 17-38 ms in joints and governor, holding the
+    interpreter, so one coming due in a long run stalls that stage as long; with the freeze
+    no collection in the loop's services took over 0.5 ms. Returns the objects frozen."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+
+
 CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
 
 
@@ -145,6 +158,60 @@ def request_cpu_latency(latency_us: int, log: logging.Logger, device: str = CPU_
         return None
     log.info("holding a CPU wake-up latency request of %d us (%s)", latency_us, device)
     return fd
+
+
+# Per-CPU PM QoS (sysfs, root). Its own spelling: "0" is no constraint, "n/a" is 0 us (no idle
+# state at all: the CPU polls).
+CPU_RESUME_LATENCY_PATH = "/sys/devices/system/cpu/cpu{cpu}/power/pm_qos_resume_latency_us"
+
+
+class PerCpuLatency:
+    """While open, the listed CPUs wake within ``latency_us`` (0: they never enter an idle
+    state, they poll); the other CPUs are left alone. Unlike ``request_cpu_latency`` this is a
+    setting of the machine, not of a process: each CPU's old value is read on enter and written
+    back on exit (a process killed by SIGKILL leaves it set).
+
+    Why only some CPUs: on a VM whose host caps its CPU time, vCPUs that all poll when idle
+    spend the whole cap, and the host then pauses the VM for ms at a time (on this 2-core VM
+    the loop's samples over 5 ms rose about fivefold with every CPU polling); one polling CPU
+    keeps most of the faster wake-ups. Figures: README, latency study."""
+
+    def __init__(self, cpus, latency_us: int, log: logging.Logger, path: str = CPU_RESUME_LATENCY_PATH):
+        self.cpus = list(cpus)
+        self.latency_us = int(latency_us)
+        self.log = log
+        self.path = path
+        self.held: dict[int, str] = {}      # cpu -> the value it had before
+
+    def _write(self, cpu: int, value: str) -> None:
+        with open(self.path.format(cpu=cpu), "w") as fh:
+            fh.write(value)
+
+    def __enter__(self):
+        value = "n/a" if self.latency_us == 0 else str(self.latency_us)
+        for cpu in self.cpus:
+            try:
+                with open(self.path.format(cpu=cpu)) as fh:
+                    old = fh.read().strip()
+                self._write(cpu, value)
+            except OSError as exc:
+                self.log.warning("cannot set CPU %d's wake-up latency to %d us (%s): none set", cpu,
+                                 self.latency_us, exc)
+                self.__exit__(None, None, None)
+                return self
+            self.held[cpu] = old
+        if self.held:
+            self.log.info("CPUs %s wake within %d us while the cell runs", sorted(self.held), self.latency_us)
+        return self
+
+    def __exit__(self, *exc):
+        for cpu, old in list(self.held.items()):
+            try:
+                self._write(cpu, old)
+            except OSError as err:
+                self.log.warning("cannot restore CPU %d's wake-up latency %r (%s)", cpu, old, err)
+            del self.held[cpu]
+        return False
 
 
 class ServiceRuntime:
@@ -213,7 +280,8 @@ class ServiceRuntime:
         self._undeclare.append(self.session.declare_queryable(config_key, on_query))
         self._health_thread = threading.Thread(target=self._health_loop, name="health", daemon=True)
         self._health_thread.start()
-        self.log.info("started (cell %s, robot %s, mode %s)", self.bus.cell, self.bus.robot, self.bus.mode)
+        self.log.info("started (cell %s, robot %s, mode %s; %d start-up objects frozen)", self.bus.cell,
+                      self.bus.robot, self.bus.mode, freeze_startup_heap())
         return self
 
     def __exit__(self, *exc):
