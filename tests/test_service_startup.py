@@ -73,4 +73,4 @@ def test_start_up_objects_are_frozen_out_of_later_collections():
     assert proc.returncode == 0, proc.stderr
     _, before, after = proc.stdout.split()
     assert int(before) == 0 and int(after) > 10_000
-    assert "start-up objects frozen)" in proc.stderr
+    assert "start-up objects frozen out of garbage collection" in proc.stderr

@@ -280,8 +280,8 @@ class ServiceRuntime:
         self._undeclare.append(self.session.declare_queryable(config_key, on_query))
         self._health_thread = threading.Thread(target=self._health_loop, name="health", daemon=True)
         self._health_thread.start()
-        self.log.info("started (cell %s, robot %s, mode %s; %d start-up objects frozen)", self.bus.cell,
-                      self.bus.robot, self.bus.mode, freeze_startup_heap())
+        self.log.info("started (cell %s, robot %s, mode %s)", self.bus.cell, self.bus.robot, self.bus.mode)
+        self.log.info("%d start-up objects frozen out of garbage collection", freeze_startup_heap())
         return self
 
     def __exit__(self, *exc):
