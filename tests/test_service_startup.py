@@ -60,8 +60,8 @@ def test_normal_start_up_is_not_cut_short():
 
 def test_start_up_objects_are_frozen_out_of_later_collections():
     """Everything alive when start-up ends (modules, models, session) goes to the collector's
-    permanent generation: later full collections do not walk it (they took 17-56 ms in the
-    loop's services)."""
+    permanent generation: later full collections do not walk it (they took up to 56 ms in
+    the loop's services)."""
     script = HEADER + textwrap.dedent("""
         import gc
         before = gc.get_freeze_count()

@@ -132,10 +132,10 @@ class InputExpiry:
 def freeze_startup_heap() -> int:
     """Collect once, then move every object alive now (modules, robot model, meshes, session)
     into the collector's permanent generation, so no later collection walks them; objects made
-    per sample are collected as before. Measured in a running cell (gc callbacks): a full
-    collection took 29-56 ms in distance and 17-38 ms in joints and governor, holding the
-    interpreter, so one coming due in a long run stalls that stage as long; with the freeze
-    no collection in the loop's services took over 0.5 ms. Returns the objects frozen."""
+    per sample are collected as before. Measured in a cell (gc callbacks, 60 s at 500 Hz): a
+    full collection took up to 56 ms in distance, 38 in joints and 17 in governor, holding the
+    interpreter, so one coming due while the cell runs stalls that stage as long; with the
+    freeze no collection in the loop's services took over 0.5 ms. Returns the objects frozen."""
     gc.collect()
     gc.freeze()
     return gc.get_freeze_count()
