@@ -63,7 +63,7 @@ def backlog(out_dir: str, report: dict) -> dict:
 
     _, series = analyse(os.path.join(out_dir, "recording.mcap"))
     s = series["latency"]
-    t, p50, n = s["t_s"], s["p50"], s["n"]
+    t, p50 = s["t_s"], s["p50"]
     out = {"buckets": int(len(t))}
     if len(t) >= 20:
         k = max(1, len(t) // 10)

@@ -24,7 +24,6 @@ import time
 import numpy as np
 import zenoh
 
-from cellguard import wire
 from cellguard.bus import open_session
 from cellguard.config import DEFAULT_CELL, DEFAULT_ROBOT, DEFAULT_ZENOH_PORT, BusSettings
 from cellguard.latency import format_table
