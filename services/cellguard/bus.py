@@ -56,11 +56,11 @@ def _flatten(obj, prefix=""):
 
 def open_session(bus: BusSettings) -> zenoh.Session:
     """A session with Zenoh's default runtime (two receive workers). One worker (ZENOH_RUNTIME
-    "(rx: (worker_threads: 1))") saves a fifth of the context switches but hardly any CPU, and
-    a callback waiting for the GIL then holds up every link of the process: one 100,000-sample
-    run at 500 Hz each, p99.99 59 ms / max 83 ms with one worker, 8.6 / 29 ms with two. Again
-    with CPU 0 polling and the start-up heap frozen: one worker 8.4 / 12.3 ms, two 4.6-5.9 /
-    10-31 ms (three runs)."""
+    "(rx: (worker_threads: 1))") saves context switches and some CPU (a 500 Hz cell: 94.5 %
+    of one CPU against 121.8, bench/results/cpu_cell.json), but a callback waiting for the GIL
+    then holds up every link of the process: one 100,000-sample run at 500 Hz each, p99.99
+    59 ms / max 83 ms with one worker, 8.6 / 29 ms with two; again with CPU 0 polling and the
+    start-up heap frozen, one worker 8.4 / 12.3 ms, two 4.6-5.9 / 10-31 ms (three runs)."""
     return zenoh.open(zenoh_config(bus))
 
 
