@@ -56,7 +56,7 @@ def test_a_cpu_that_cannot_be_set_leaves_every_cpu_as_it_was(tmp_path, caplog):
     assert "cannot set CPU 1's wake-up latency" in caplog.text
 
 
-def test_cpu_list_accepts_cpus_of_this_machine_only():
+def test_cpu_list_accepts_cpus_available_here_only():
     import argparse
 
     first = min(os.sched_getaffinity(0))

@@ -216,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cpu_list(text: str) -> list[int]:
-    """``0,2``: CPU numbers that exist on this machine."""
+    """``0,2``: CPU numbers this process may run on (``os.sched_getaffinity``)."""
     try:
         cpus = sorted({int(c) for c in text.split(",") if c.strip()})
     except ValueError:
@@ -224,7 +224,7 @@ def _cpu_list(text: str) -> list[int]:
     present = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
     unknown = [c for c in cpus if c not in present]
     if not cpus or unknown:
-        raise argparse.ArgumentTypeError(f"{text!r}: CPUs {unknown or '(none)'} not on this machine (it has {present})")
+        raise argparse.ArgumentTypeError(f"{text!r}: CPUs {unknown or '(none)'} not available here (this process may run on {present})")
     return cpus
 
 
