@@ -261,6 +261,36 @@ def _synthetic_run(tmp_path, script: ArmScript, *, t_slow_s: float, stop_s: floa
     return tmp_path
 
 
+def test_frames_held_back_on_the_way_are_not_read_as_a_jolt():
+    """A tool gliding at 1.1 m/s, sampled every 8 ms; a 24 ms pause of the receiver bunches
+    three frames with the fourth. Placed at their receive times they would read as a violent
+    deceleration; left out, the derivatives see the steady glide they are."""
+    from cellguard.scenarios.truth import _derivatives, received_on_time
+
+    t_sample = np.arange(0.0, 1.0, 0.008)
+    tool = np.stack([1.1 * t_sample, np.zeros_like(t_sample), np.zeros_like(t_sample)], axis=1)
+    t_recv = t_sample + 0.0002
+    k = 60
+    t_recv[k:k + 3] = t_recv[k + 3] - np.array([60e-6, 40e-6, 20e-6])   # held back, then together
+    _, _, a_raw, _ = _derivatives(t_recv, tool)
+    assert np.abs(a_raw).max() > 20.0                # what the evaluation read before
+
+    keep = received_on_time(t_recv)
+    assert list(np.flatnonzero(~keep)) == [k, k + 1, k + 2]
+    _, speed, a_tan, _ = _derivatives(t_recv[keep], tool[keep])
+    assert np.abs(a_tan).max() < 0.5
+    assert speed[10:-10] == pytest.approx(1.1, abs=0.01)
+
+
+def test_a_pause_of_the_sender_keeps_every_frame():
+    """A gap before a frame (the controller sent it late) is not a bunch: nothing is left out."""
+    from cellguard.scenarios.truth import received_on_time
+
+    t = np.arange(0.0, 1.0, 0.008)
+    t[50:] += 0.024
+    assert received_on_time(t).all()
+
+
 def test_truth_measures_stop_resume_and_cycle_time(tmp_path):
     from cellguard.scenarios.truth import evaluate_run
 

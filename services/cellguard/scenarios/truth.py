@@ -29,7 +29,10 @@ Measures (all in the scenario window: script time 0 to the end of the recording)
   or the slow-down plus the reaction delay, whichever is first) to standstill (or to the end
   without one): positions resampled to a uniform 8 ms grid, Savitzky-Golay derivatives over 7
   samples (56 ms), order 3; ``window_peak_*`` the same over the whole window (there the
-  program's own blends dominate);
+  program's own blends dominate). Frames are placed at their receive time, so frames held
+  back on the way (a pause of the receiving host: they then arrive together) are left out of
+  the derivatives (``received_on_time``): three 8 ms frames bunched by a 24 ms pause at 1.1
+  m/s read as a 34 m/s^2 deceleration otherwise;
 - ``stop_command_tool_speed_mps``: the tool's speed when the first stop frame after the
   slow-down came (``stop_command_t_s``); StopMove brakes from there as hard as the controller
   does, so this is the figure of a gentle stop (0: the override had already brought the robot
@@ -140,6 +143,19 @@ def _segments(script: ArmScript, t_s: float):
     return [HumanSegment(n, a, b, r) for n, a, b, r in script.segments_at(t_s)]
 
 
+def received_on_time(t_s: np.ndarray) -> np.ndarray:
+    """Mask of the frames not held back on their way: a frame followed by the next one within
+    half the stream's usual interval (the median) arrived late, bunched with the next one, so
+    its receive time is not when it was sampled. The last frame is kept. (A pause of the
+    sender instead leaves a gap before a frame, whose receive time is then right.)"""
+    t_s = np.asarray(t_s, dtype=float)
+    keep = np.ones(len(t_s), dtype=bool)
+    if len(t_s) > 2:
+        dt = np.diff(t_s)
+        keep[:-1] = dt >= 0.5 * float(np.median(dt))
+    return keep
+
+
 def _derivatives(t_s: np.ndarray, p: np.ndarray):
     """Tool speed, tangential acceleration and jerk magnitude on a uniform grid."""
     from scipy.signal import savgol_filter
@@ -205,7 +221,8 @@ def evaluate_run(run_dir: str | os.PathLike, *, prefer_cad: bool = True) -> dict
     min_sep = float(dt_known[i_min])
     if not math.isfinite(min_sep):
         min_sep = float(np.min(d_caps[in_window]))      # never within CAD_BELOW_M: at least this
-    grid, speed, a_tan, jerk = _derivatives(tj, tool)
+    on_time = received_on_time(tj)
+    grid, speed, a_tan, jerk = _derivatives(tj[on_time], tool[on_time])
     speed_at = lambda t: float(np.interp(t, grid, speed))   # noqa: E731
     out["min_separation_m"] = min_sep
     out["min_separation_t_s"] = float(tj[i_min])
