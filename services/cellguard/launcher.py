@@ -221,7 +221,7 @@ def _cpu_list(text: str) -> list[int]:
         cpus = sorted({int(c) for c in text.split(",") if c.strip()})
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r}: a comma-separated list of CPU numbers") from None
-    present = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
+    present = sorted(os.sched_getaffinity(0))
     unknown = [c for c in cpus if c not in present]
     if not cpus or unknown:
         raise argparse.ArgumentTypeError(f"{text!r}: CPUs {unknown or '(none)'} not available here (this process may run on {present})")

@@ -197,20 +197,23 @@ class PerCpuLatency:
             except OSError as exc:
                 self.log.warning("cannot set CPU %d's wake-up latency to %d us (%s): none set", cpu,
                                  self.latency_us, exc)
-                self.__exit__(None, None, None)
+                self._restore()
                 return self
             self.held[cpu] = old
         if self.held:
             self.log.info("CPUs %s wake within %d us while the cell runs", sorted(self.held), self.latency_us)
         return self
 
-    def __exit__(self, *exc):
-        for cpu, old in list(self.held.items()):
+    def _restore(self) -> None:
+        for cpu, old in self.held.items():
             try:
                 self._write(cpu, old)
             except OSError as err:
                 self.log.warning("cannot restore CPU %d's wake-up latency %r (%s)", cpu, old, err)
-            del self.held[cpu]
+        self.held.clear()
+
+    def __exit__(self, *exc):
+        self._restore()
         return False
 
 
