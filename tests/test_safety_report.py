@@ -63,3 +63,91 @@ def test_cli_with_config_file(tmp_path, capsys):
     assert cli_main(["safety-report", "--config", str(bad), "--out", str(tmp_path / "x")]) == 2
     assert "jump" in capsys.readouterr().err
     assert math.isfinite(data["S_p_at_rest_m"])
+
+
+def _program_recording(path, *, applied_percent: float, settle_after_s: float = 0.5):
+    """The emulator's pick-and-place program recorded as the cell records it: robot_state at
+    250 Hz, controller_status at 25 Hz. For the first ``settle_after_s`` the controller has
+    applied ``applied_percent`` but not settled on it, and the robot still runs at 100 % (the
+    planner's reaction): a measure that used those samples would scale 100 % speed up as if it
+    were ``applied_percent``. A StopMove is held for one second in the middle."""
+    from cellguard.recording import McapBusWriter
+    from cellguard.v1 import messages_pb2 as pb
+    from cellguard_emulator.trajectory import PickPlaceTrajectory
+
+    prefix = "cellguard/@v1/cell1/irb120/"
+    traj = PickPlaceTrajectory()
+    frac = applied_percent / 100.0
+    t0 = 1_800_000_000_000_000_000
+    duration_s = settle_after_s + 2.0 * traj.period_s / frac + 1.0
+    tri = {True: pb.ControllerStatus.TRI_TRUE, False: pb.ControllerStatus.TRI_FALSE}
+    with open(path, "wb") as fh:
+        w = McapBusWriter(fh)
+        tau = 0.0
+        for i in range(int(duration_s / 0.004)):
+            t = i * 0.004
+            ns = t0 + int(t * 1e9)
+            settled = t >= settle_after_s
+            held = duration_s / 2 <= t < duration_s / 2 + 1.0
+            if i % 10 == 0:
+                st = pb.ControllerStatus(acknowledged=True, applied_override_percent=applied_percent,
+                                         commanded_override_percent=applied_percent,
+                                         settled=tri[settled], held=tri[held])
+                st.header.stamp_ns = ns
+                w.write(prefix + "controller_status", st.SerializeToString(), log_time_ns=ns, publish_time_ns=ns)
+            rate = 0.0 if held else (frac if settled else 1.0)
+            rs = pb.RobotState(positions_rad=traj.position_rad(tau).tolist(),
+                               velocities_rad_s=(traj.velocity_rad_per_tau(tau) * rate).tolist())
+            rs.header.stamp_ns = ns
+            w.write(prefix + "robot_state", rs.SerializeToString(), log_time_ns=ns + 1, publish_time_ns=ns + 1)
+            tau += 0.004 * rate
+        w.finish()
+    return traj
+
+
+def _program_full_speed_mps(traj) -> float:
+    import numpy as np
+
+    from cellguard.lookahead import RobotMotion
+    from cellguard.robot_model import load_robot_model
+
+    motion = RobotMotion(load_robot_model(None))
+    return max(motion.max_surface_speed_mps(traj.position_rad(t), traj.velocity_rad_per_tau(t))
+               for t in np.arange(0.0, traj.period_s, 0.004))
+
+
+def test_program_speed_measured_from_a_recording_at_half_override(tmp_path, capsys):
+    rec = tmp_path / "program.mcap"
+    traj = _program_recording(rec, applied_percent=50.0)
+    truth = _program_full_speed_mps(traj)
+    cfg = tmp_path / "cell.json5"
+    cfg.write_text("{ governor: { law: 'iso15066', robot_speed_full_mps: 1.5 } }")
+    assert cli_main(["safety-report", "--config", str(cfg), "--out", str(tmp_path / "ok"), "--recording", str(rec)]) == 0
+    data = json.loads((tmp_path / "ok" / "safety_report.json").read_text())
+    ps = data["program_speed"]
+    # scaled from 50 % to 100 %; the unsettled start (at twice the speed) and the held second
+    # are left out
+    assert ps["full_speed_mps"] == pytest.approx(truth, rel=0.01)
+    assert ps["samples"]["unsettled_or_held"] > 0 and ps["covers_configured"] is True
+    assert ps["settled_motion_s"] == pytest.approx(2 * traj.period_s / 0.5, abs=0.1)
+    assert "covers the measured" in capsys.readouterr().out
+    # a configuration below the program's speed is refused with exit 1
+    cfg.write_text("{ governor: { law: 'iso15066', robot_speed_full_mps: %.3f } }" % (truth * 0.9))
+    assert cli_main(["safety-report", "--config", str(cfg), "--out", str(tmp_path / "low"), "--recording", str(rec)]) == 1
+    assert "UNSAFE" in capsys.readouterr().out
+
+
+def test_program_speed_without_controller_status_is_not_checked(tmp_path, capsys):
+    from cellguard.recording import McapBusWriter
+    from cellguard.v1 import messages_pb2 as pb
+
+    rec = tmp_path / "joints_only.mcap"
+    with open(rec, "wb") as fh:
+        w = McapBusWriter(fh)
+        rs = pb.RobotState(positions_rad=[0.0] * 6, velocities_rad_s=[1.0] * 6)
+        w.write("cellguard/@v1/cell1/irb120/robot_state", rs.SerializeToString(), log_time_ns=1, publish_time_ns=1)
+        w.finish()
+    assert cli_main(["safety-report", "--out", str(tmp_path / "o"), "--recording", str(rec)]) == 1
+    out = capsys.readouterr().out
+    assert "not checked" in out
+    assert cli_main(["safety-report", "--out", str(tmp_path / "o"), "--recording", str(tmp_path / "none.mcap")]) == 2

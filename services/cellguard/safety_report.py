@@ -1,4 +1,4 @@
-"""``cellguard safety-report [--config FILE] [--out DIR]``: what a governor configuration guarantees.
+"""``cellguard safety-report [--config FILE] [--out DIR] [--recording REC]``: what a governor configuration guarantees.
 
 For the governor settings of a configuration (built-in defaults when no file is given; the
 environment applies as it does to the service), writes to DIR (default ``safety_report``):
@@ -12,7 +12,11 @@ environment applies as it does to the service), writes to DIR (default ``safety_
   the configured law as it acts on the *measured* separation with look-ahead;
 * ``iso15066.png``: the iso15066 override against separation at several robot speeds;
 * ``protective_distance.png``: S_p split into its terms against the robot speed;
-* ``reaction_budget.png``: the reaction budget.
+* ``reaction_budget.png``: the reaction budget;
+* with ``--recording`` (a recording of the robot running its program), ``program_speed``: the
+  program's fastest point per 100 % override, measured (``cellguard.program_speed``), against
+  ``robot_speed_full_mps``; exit 1 when the program is faster than configured or when the
+  recording cannot show it.
 
 Smallest safe d_stop. The lasota law commands stop only once the separation is below d_stop;
 from then on the robot needs S_p(v) to be at rest before the person arrives. So without
@@ -204,9 +208,20 @@ def _plain(obj):
     return obj
 
 
-def write_report(settings, out_dir: str) -> dict:
+def write_report(settings, out_dir: str, *, recording=None) -> dict:
+    """The report's files; with ``recording``, the program's measured v_full beside the
+    configured one (``program_speed``)."""
     os.makedirs(out_dir, exist_ok=True)
     report = compute(settings)
+    if recording is not None:   # imported here: the robot model and its meshes only with --recording
+        from cellguard.lookahead import RobotMotion
+        from cellguard.program_speed import measure_program_speed, verdict
+        from cellguard.robot_model import load_robot_model
+
+        measured = measure_program_speed(recording, RobotMotion(load_robot_model(settings.urdf or None)))
+        measured["verdict"] = verdict(measured, settings.robot_speed_full_mps)
+        measured["covers_configured"] = measured["full_speed_mps"] <= settings.robot_speed_full_mps  # NaN: not shown
+        report["program_speed"] = measured
     report["figures"] = [os.path.basename(f) for f in _plot(report, settings, out_dir)]
     with open(os.path.join(out_dir, "safety_report.json"), "w") as fh:
         json.dump(_plain(report), fh, indent=2, allow_nan=False)
@@ -219,6 +234,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="cellguard safety-report", description=__doc__.splitlines()[0])
     parser.add_argument("-c", "--config", metavar="FILE", help="cellguard JSON5 configuration (default: built-in defaults)")
     parser.add_argument("--out", metavar="DIR", default="safety_report", help="output directory (default safety_report)")
+    parser.add_argument("--recording", metavar="REC", help="a recording of the robot running its program: measure "
+                        "the program's fastest point per 100 %% override and check robot_speed_full_mps against it "
+                        "(exit 1 when the program is faster)")
     args = parser.parse_args(argv)
     try:
         file_data = read_config_file(args.config) if args.config else {}
@@ -226,7 +244,11 @@ def main(argv=None) -> int:
     except ConfigError as exc:
         print(f"cellguard safety-report: configuration error: {exc}", file=sys.stderr)
         return 2
-    report = write_report(settings, args.out)
+    try:
+        report = write_report(settings, args.out, recording=args.recording)
+    except (OSError, ValueError) as exc:
+        print(f"cellguard safety-report: {args.recording}: {exc}", file=sys.stderr)
+        return 2
     b = report["reaction_budget_s"]
     print(f"reaction budget: sensing {b['sensing_s'] * 1000:.0f} + transport {b['transport_s'] * 1000:.0f} + compute "
           f"{b['compute_s'] * 1000:.0f} + controller {b['controller_reaction_s'] * 1000:.0f} = {b['total_s'] * 1000:.0f} ms")
@@ -235,6 +257,9 @@ def main(argv=None) -> int:
     print(report["d_stop_verdict"])
     print(report["d_stop_verdict_lookahead"])
     print(f"written: {os.path.join(args.out, 'safety_report.json')} and {', '.join(report['figures'])}")
+    if "program_speed" in report:
+        print(report["program_speed"]["verdict"])
+        return 0 if report["program_speed"]["covers_configured"] else 1
     return 0
 
 
