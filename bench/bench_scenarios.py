@@ -7,7 +7,7 @@ plots go to ``scenarios_runs/`` next to them. Environment:
 
     CELLGUARD_BENCH_SCENARIOS=default|all|<subset>|<pattern,...>   what to run (default: default)
     CELLGUARD_BENCH_SUITE=FILE                                      another suite file
-    CELLGUARD_BENCH_LAWS=lasota,iso15066                             some of the suite's laws
+    CELLGUARD_BENCH_LAWS=lasota,iso15066                             some of the suite's laws (or ablations)
     CELLGUARD_BENCH_RESUME=1                                         keep runs that already ran
 
     python -m bench.run scenarios
@@ -28,7 +28,7 @@ def run(results_dir: str) -> dict:
     suite = load_suite(os.environ.get("CELLGUARD_BENCH_SUITE") or None)
     what = os.environ.get("CELLGUARD_BENCH_SCENARIOS", "default")
     scenarios = suite.selection(what)
-    laws = [x.strip() for x in os.environ.get("CELLGUARD_BENCH_LAWS", "").split(",") if x.strip()] or list(suite.laws)
+    laws = [x.strip() for x in os.environ.get("CELLGUARD_BENCH_LAWS", "").split(",") if x.strip()] or list(suite.run_laws)
     out = Path(results_dir) / "scenarios_runs"
     resume = os.environ.get("CELLGUARD_BENCH_RESUME", "") not in ("", "0")
     if out.exists() and not resume:

@@ -115,7 +115,17 @@ def test_default_suite_covers_the_issue_matrix():
     assert any(s.direction == "closing" for s in suite.scenarios)
     assert any(s.dropouts_s for s in suite.scenarios) and any(s.swap for s in suite.scenarios)
     assert any(s.plan.get("end_distance_m") for s in suite.scenarios)   # hold inside the slow zone
-    assert set(suite.laws) == {"lasota", "lasota_lookahead", "iso15066", "iso15066_stop"}
+    assert suite.run_laws == ("lasota", "lasota_lookahead", "iso15066", "iso15066_stop", "iso15066_stop_program")
+    # the ablations are runnable laws, not run unless named: each differs from its base law in
+    # exactly the mean it turns off
+    ablations = set(suite.laws) - set(suite.run_laws)
+    assert ablations == {"iso15066_stop_no_margin", "iso15066_stop_program_hold_0_5s", "iso15066_stop_program_speed_1_5"}
+    program = suite.laws["iso15066_stop_program"]
+    assert {k for k in program if program[k] != suite.laws["iso15066_stop_program_hold_0_5s"].get(k)} == {"restart_hold_s"}
+    assert {k for k in program if program[k] != suite.laws["iso15066_stop_program_speed_1_5"].get(k)} == {
+        "robot_speed_full_mps", "stop_time_s", "stop_distance_m"}
+    stop = suite.laws["iso15066_stop"]
+    assert {k for k in stop if stop[k] != suite.laws["iso15066_stop_no_margin"][k]} == {"command_margin_m"}
     assert suite.laws["lasota"] == {"law": "lasota", "lookahead": False}
     # every law of the suite is a governor configuration the governor accepts
     for name, section in suite.laws.items():
@@ -136,6 +146,12 @@ def test_suite_errors_name_the_entry(tmp_path):
         load_suite(p)
     p.write_text("scenarios:\n  - name: 'a_{hand_speed_mps}'\n    matrix: {hand_speed_mps: [1.0, 1.0]}\n")
     with pytest.raises(SuiteError, match="duplicate"):
+        load_suite(p)
+    p.write_text("laws: {a: {law: lasota}}\nablations: {a: {law: iso15066}}\nscenarios: []\n")
+    with pytest.raises(SuiteError, match="'a' is both a law and an ablation"):
+        load_suite(p)
+    p.write_text("laws: {a: {law: lasota}}\nablations: [b]\nscenarios: []\n")
+    with pytest.raises(SuiteError, match="ablations: expected a mapping"):
         load_suite(p)
 
 
@@ -459,7 +475,8 @@ def test_cli_lists_a_subset_and_refuses_unknown_ones(capsys):
 
     assert main(["scenarios", "list", "--subset", "ci"]) == 0
     out = capsys.readouterr().out
-    assert "approach_tool_head_on_1.6mps_400ms" in out and "1 scenarios x 4 laws" in out
+    assert "approach_tool_head_on_1.6mps_400ms" in out and "1 scenarios x 5 laws" in out
+    assert "ablations, run when named: iso15066_stop_no_margin" in out
     assert main(["scenarios", "list", "--subset", "nope"]) == 2
     assert "subset 'nope': valid: ci, default" in capsys.readouterr().err
 

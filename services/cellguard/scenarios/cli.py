@@ -34,7 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run scenarios x laws through the whole loop, evaluate, report")
     _selection_args(run)
     run.add_argument("--out", metavar="DIR", help="output folder (default runs/scenarios-<timestamp>)")
-    run.add_argument("--laws", help="comma-separated law names of the suite (default: all)")
+    run.add_argument("--laws", help="comma-separated law or ablation names of the suite (default: its laws)")
     run.add_argument("--no-plots", action="store_true")
     run.add_argument("--resume", action="store_true", help="keep the runs in --out that already ran")
     rep = sub.add_parser("report", help="(re)write the table and plots of a run folder")
@@ -119,9 +119,11 @@ def main(argv=None) -> int:
         for sc in scenarios:
             print(f"{sc.name:48s} {sc.kind:8s} {sc.target:12s} {sc.direction:8s} {sc.hand_speed_mps:5.2f} m/s "
                   f"{sc.reaction_delay_ms:5.0f} ms")
-        print(f"{len(scenarios)} scenarios x {len(suite.laws)} laws ({', '.join(suite.laws)})")
+        ablations = [x for x in suite.laws if x not in suite.run_laws]
+        print(f"{len(scenarios)} scenarios x {len(suite.run_laws)} laws ({', '.join(suite.run_laws)})"
+              + (f"; ablations, run when named: {', '.join(ablations)}" if ablations else ""))
         return 0
-    laws = list(suite.laws)
+    laws = list(suite.run_laws)
     if args.laws:
         laws = [x.strip() for x in args.laws.split(",") if x.strip()]
         bad = [x for x in laws if x not in suite.laws]

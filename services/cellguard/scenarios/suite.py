@@ -9,6 +9,8 @@ A suite file::
       lasota: {law: lasota, lookahead: false}
       lasota_lookahead: {law: lasota, lookahead: true}
       iso15066: {law: iso15066}
+    ablations:                  # laws run only when named (--laws): one mean turned off at a time
+      iso15066_no_margin: {law: iso15066, command_margin_m: 0}
     run: {tail_s: 1.0, settle_s: 1.0, robot_wait_s: 20}
     subsets: {ci: [name patterns], default: [...]}
     scenarios:
@@ -47,7 +49,7 @@ KINDS = ("approach", "script")
 SCENARIO_KEYS = ("name", "kind", "matrix", "target", "direction", "hand_speed_mps", "reaction_delay_ms",
                  "program_speed_fraction", "dropouts_s", "swap", "plan", "script", "sync", "laws", "tags",
                  "description", "meet_joint1_rad")
-SUITE_KEYS = ("name", "description", "robot", "human", "laws", "run", "subsets", "scenarios")
+SUITE_KEYS = ("name", "description", "robot", "human", "laws", "ablations", "run", "subsets", "scenarios")
 DEFAULT_LAWS = {
     "lasota": {"law": "lasota", "lookahead": False},
     "lasota_lookahead": {"law": "lasota", "lookahead": True},
@@ -90,12 +92,18 @@ class Scenario:
 class Suite:
     name: str
     path: str
-    laws: dict
+    laws: dict                  # every law a run may name: ``laws`` and ``ablations``
     scenarios: tuple
     human: dict
     run: dict
     subsets: dict
     description: str = ""
+    default_laws: tuple = ()    # the laws run when none are named (the file's ``laws``)
+
+    @property
+    def run_laws(self) -> tuple:
+        """The laws a run takes when none are named: the file's ``laws`` (not its ablations)."""
+        return self.default_laws or tuple(self.laws)
 
     def selection(self, what: str) -> list[Scenario]:
         """The scenarios a benchmark's ``CELLGUARD_BENCH_SCENARIOS`` names: ``all``, a subset's
@@ -169,6 +177,14 @@ def load_suite(path: str | os.PathLike | None = None) -> Suite:
     laws = data.get("laws") or DEFAULT_LAWS
     if not isinstance(laws, dict) or not laws:
         raise SuiteError(f"{p}: laws: expected a mapping name -> governor settings")
+    ablations = data.get("ablations") or {}
+    if not isinstance(ablations, dict):
+        raise SuiteError(f"{p}: ablations: expected a mapping name -> governor settings")
+    both = sorted(set(laws) & set(ablations))
+    if both:
+        raise SuiteError(f"{p}: {both[0]!r} is both a law and an ablation")
+    default_laws = tuple(laws)
+    laws = {**laws, **ablations}
     subsets = {k: list(v) for k, v in (data.get("subsets") or {}).items()}
     out: list[Scenario] = []
     for i, entry in enumerate(data.get("scenarios") or ()):
@@ -200,7 +216,8 @@ def load_suite(path: str | os.PathLike | None = None) -> Suite:
     if dup:
         raise SuiteError(f"{p}: duplicate scenario names: {', '.join(dup[:5])}")
     return Suite(name=str(data.get("name", p.stem)), path=str(p), laws=dict(laws), scenarios=tuple(out),
-                 human=human, run=run, subsets=subsets, description=str(data.get("description", "")))
+                 human=human, run=run, subsets=subsets, description=str(data.get("description", "")),
+                 default_laws=default_laws)
 
 
 def _scenario(f: dict, where: str, laws: dict) -> Scenario:

@@ -37,8 +37,22 @@ laws:                             # name -> governor section of the cellguard co
   # S_p charged for the protective stop's reaction (StopMove, 0.1 s), not the speed change's
   # (0.5 s); braking from 1.5 m/s in 0.2 s over 0.15 m (the emulator measures about 0.14 s and
   # 0.10 m); v_h 2.0 m/s at every distance (the suite's hands reach 2.0 m/s beyond 0.5 m).
-  iso15066_stop: {law: iso15066, protective_action: stop, stop_reaction_s: 0.1, stop_time_s: 0.2,
-                  stop_distance_m: 0.15, human_speed: fixed, human_speed_mps: 2.0, command_margin_m: 0.03}
+  iso15066_stop: &stop {law: iso15066, protective_action: stop, stop_reaction_s: 0.1, stop_time_s: 0.2,
+                        stop_distance_m: 0.15, human_speed: fixed, human_speed_mps: 2.0, command_margin_m: 0.03}
+  # iso15066_stop with the program's own speed and a short restart hold:
+  # - v_full 1.3 m/s: the emulated program's fastest point measured at 100 % (1.27 m/s; `cellguard
+  #   safety-report --recording`), not the 1.5 m/s every law above assumes; braking from it at the
+  #   same deceleration as above (7.5 m/s^2): 0.175 s over 0.115 m. The speed supervision stops
+  #   the robot (latched) should the program ever outrun it.
+  # - restart_hold_s 0.1 (0.5 above): after a stop the separation must stay clear 0.1 s before
+  #   the override rises; the law still bounds every command, so the hold only damps chatter.
+  iso15066_stop_program: &program {<<: *stop, robot_speed_full_mps: 1.3, stop_time_s: 0.175,
+                                   stop_distance_m: 0.115, restart_hold_s: 0.1}
+
+ablations:                        # run only when named (--laws): one mean turned off at a time
+  iso15066_stop_no_margin: {<<: *stop, command_margin_m: 0.0}
+  iso15066_stop_program_hold_0_5s: {<<: *program, restart_hold_s: 0.5}
+  iso15066_stop_program_speed_1_5: {<<: *program, robot_speed_full_mps: 1.5, stop_time_s: 0.2, stop_distance_m: 0.15}
 
 run:
   tail_s: 1.0                     # keep recording after the script ends
