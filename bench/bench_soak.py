@@ -1,6 +1,7 @@
 """Soak: the whole cell for hours, its memory, descriptors, latency drift and recording checked.
 
-``cellguard up`` (emulated robot, simulated person at 500 Hz, every service its own process)
+``cellguard up`` (emulated robot, simulated person at 500 Hz, every service its own process,
+tuned as ``bench_loop`` runs it: as root SCHED_FIFO and CPU 0 kept out of idle states)
 for ``--soak-hours`` (default 1; a day: ``--soak-hours 24``), with the recorder splitting its
 recording every ``--split-s`` (default: a sixth of the run, at least 60 s). Measured:
 
@@ -8,9 +9,15 @@ recording every ``--split-s`` (default: a sixth of the run, at least 60 s). Meas
   (60 s). Flat after warm-up (the first sixth of the run, at least 2 samples): the last sample
   at most 5 % above the first after warm-up (RSS; descriptors: no more than at warm-up's end);
 - the sensing-to-actuation latency per 5-minute window (``--window-s``), from the recording
-  (``cellguard report``'s definition): no drift, the last window's p99 within 1.2x the first's;
-- every recorded count exact: per stream and source, the recorded sequence numbers are
-  contiguous (nothing lost between publisher and file), across every segment;
+  (``cellguard report``'s definition): no drift, the last window's p99 within 1.2x the first's.
+  The machine is shared: beside each window's p99 are the load average (1 min, sampled every
+  10 s) and the CPU time stolen by the host over the window, so a reader can tell load
+  from drift;
+- every recorded count exact: each segment's own count per topic (the recorder's metadata
+  record) equals the messages in it, and the samples the recorder counted as missed
+  (``missed.<stream>``, from the gaps in each publisher's sequence) equal the gaps in the
+  file; beside it, how many of the loop's samples never reached the file (per stream and
+  source, the recorded sequence numbers contiguous: nothing lost between publisher and file);
 - the recording rotated as configured: as many segments as the run's length over split_s
   (within one), each finished (a readable summary).
 
@@ -37,6 +44,31 @@ RESULTS_DIR = Path(__file__).resolve().parent / "results"
 RUN_BY_DEFAULT = False          # an hour at least: `make bench` runs it only when named (ARGS=soak)
 RSS_GROWTH_LIMIT = 1.05
 P99_DRIFT_LIMIT = 1.2
+LOAD_SAMPLE_S = 10.0
+
+
+def machine_load() -> dict:
+    """Now: the 1-minute load average and the CPU time stolen by the host so far (s, all CPUs)."""
+    with open("/proc/loadavg") as fh:
+        load1 = float(fh.read().split()[0])
+    with open("/proc/stat") as fh:
+        cpu = fh.readline().split()
+    steal_s = int(cpu[8]) / os.sysconf("SC_CLK_TCK") if len(cpu) > 8 else 0.0
+    return {"wall_s": time.time(), "load1": load1, "steal_s": steal_s}
+
+
+def load_in(loads: list[dict], start_wall_s: float, end_wall_s: float) -> dict:
+    """The load samples of [start, end): mean and max 1-minute load average, CPU time stolen
+    (share of all CPUs over the span)."""
+    inside = [x for x in loads if start_wall_s <= x["wall_s"] < end_wall_s]
+    if not inside:
+        return {}
+    out = {"load1_mean": round(float(np.mean([x["load1"] for x in inside])), 2),
+           "load1_max": max(x["load1"] for x in inside)}
+    if len(inside) > 1 and inside[-1]["wall_s"] > inside[0]["wall_s"]:
+        out["steal_share"] = round((inside[-1]["steal_s"] - inside[0]["steal_s"])
+                                   / ((inside[-1]["wall_s"] - inside[0]["wall_s"]) * (os.cpu_count() or 1)), 4)
+    return out
 
 
 def _children(pid: int) -> list:
@@ -105,32 +137,64 @@ def latency_windows(recording: Path, window_s: float) -> list[dict]:
     rows = []
     for w in sorted(by_window):
         v = np.array(by_window[w])
-        rows.append({"window": w, "start_s": w * window_s, "n": int(v.size), "p50_ms": float(np.percentile(v, 50)),
+        rows.append({"window": w, "start_s": w * window_s, "start_wall_s": t0 * 1e-9 + w * window_s,
+                     "n": int(v.size), "p50_ms": float(np.percentile(v, 50)),
                      "p99_ms": float(np.percentile(v, 99)), "max_ms": float(v.max())})
     return rows
 
 
-def sequence_check(recording: Path) -> dict:
+def sequence_check(recording: Path) -> tuple[dict, dict]:
     """Per (stream, source): messages recorded, and the sequence numbers missing between the
-    first and the last one recorded (0 everywhere: nothing lost on the way to the file)."""
+    first and the last one recorded (0 everywhere: nothing lost on the way to the file), also
+    counted up to the recorder's last health message (``missing_before_last_health``); and that
+    message's counters (the recorder's own ``missed.<stream>``)."""
     from cellguard.report import iter_recording
 
     seqs: dict[tuple, list] = {}
-    for stream, _topic, msg, _log in iter_recording(str(recording)):
+    recorder_counters: dict = {}
+    health_stamp_ns = 0
+    for stream, _topic, msg, log_ns in iter_recording(str(recording)):
         h = getattr(msg, "header", None)
+        if stream == "health/recorder":
+            recorder_counters, health_stamp_ns = dict(msg.counters), msg.header.stamp_ns
         if h is None or not h.seq:
             continue
-        seqs.setdefault((stream, h.source_id), []).append(h.seq)
+        seqs.setdefault((stream, h.source_id), []).append((h.seq, log_ns))
     out = {}
     for (stream, source), s in sorted(seqs.items()):
-        a = np.unique(np.array(s, dtype=np.int64))
-        out[f"{stream} {source}"] = {"recorded": len(s), "duplicates": len(s) - int(a.size),
-                                     "missing": int(a[-1] - a[0] + 1 - a.size)}
-    return out
+        a = np.unique(np.array([q for q, _ in s], dtype=np.int64))
+        b = np.unique(np.array([q for q, t in s if t < health_stamp_ns], dtype=np.int64))
+        out[f"{stream} {source}"] = {"stream": stream, "recorded": len(s), "duplicates": len(s) - int(a.size),
+                                     "missing": int(a[-1] - a[0] + 1 - a.size),
+                                     "missing_before_last_health": int(b[-1] - b[0] + 1 - b.size) if b.size else 0}
+    return out, recorder_counters
+
+
+def counts_exact(summary: dict, seq: dict, recorder_counters: dict) -> dict:
+    """The recording's own counts against what is in it: each topic's count in the recorder's
+    metadata records (added over segments) against the messages in the files' summaries, and
+    per stream the recorder's ``missed.<stream>`` (its last health message) against the gaps
+    in the file among the messages it had recorded by then."""
+    meta = {t: int(n) for t, n in (summary["metadata"].get("recorder") or {}).items()}
+    topics = set(meta) | set(summary["counts"])
+    topic_diff = {t: summary["counts"].get(t, 0) - meta.get(t, 0) for t in sorted(topics)
+                  if summary["counts"].get(t, 0) != meta.get(t, 0)}
+    gaps: dict[str, int] = {}
+    for v in seq.values():
+        gaps[v["stream"]] = gaps.get(v["stream"], 0) + v["missing_before_last_health"]
+    missed = {k[len("missed."):]: int(v) for k, v in recorder_counters.items() if k.startswith("missed.")}
+    per_stream = {s: {"gaps_in_file": gaps.get(s, 0), "recorder_missed": missed.get(s, 0)}
+                  for s in sorted(set(gaps) | set(missed)) if gaps.get(s, 0) or missed.get(s, 0)}
+    return {"topics": len(topics), "topic_count_differences": topic_diff, "missed_against_gaps": per_stream,
+            "exact": bool(recorder_counters) and not topic_diff
+            and all(v["recorder_missed"] == v["gaps_in_file"] for v in per_stream.values()),
+            "lost_on_the_bus": sum(v["missing"] for v in seq.values()),
+            "recorded": sum(v["recorded"] for v in seq.values())}
 
 
 def run(out_dir: str | Path = RESULTS_DIR, *, soak_hours: float = 1.0, sample_s: float = 60.0,
-        window_s: float = 300.0, split_s: float | None = None) -> dict:
+        window_s: float = 300.0, split_s: float | None = None, tuned: bool = True) -> dict:
+    from bench.bench_loop import TUNED_ARGS
     from cellguard.report import recording_summary
 
     duration_s = soak_hours * 3600.0
@@ -147,23 +211,32 @@ def run(out_dir: str | Path = RESULTS_DIR, *, soak_hours: float = 1.0, sample_s:
             listen = f"tcp/127.0.0.1:{s.getsockname()[1]}"
         out = tmp / "run"
         cell = subprocess.Popen([str(Path(sys.executable).parent / "cellguard"), "up", "--duration", str(duration_s),
-                                 "--out", str(out), "-c", str(cfg), "-l", listen, "--no-rerun"],
+                                 "--out", str(out), "-c", str(cfg), "-l", listen, "--no-rerun",
+                                 *(TUNED_ARGS if tuned else [])],
                                 stdout=subprocess.DEVNULL, stderr=open(tmp / "up.log", "wb"))
-        samples = []
+        samples, loads = [], [machine_load()]
         t_start = time.monotonic()
         next_sample = t_start + min(sample_s, 10.0)          # a first sample once the cell is up
+        next_load = t_start + LOAD_SAMPLE_S
         while cell.poll() is None:
             now = time.monotonic()
             if now >= next_sample:
-                samples.append({"t_s": round(now - t_start, 1), "processes": sample_processes(cell.pid)})
+                samples.append({"t_s": round(now - t_start, 1), "load1": machine_load()["load1"],
+                                "processes": sample_processes(cell.pid)})
                 next_sample += sample_s
-            time.sleep(min(1.0, max(0.05, next_sample - time.monotonic())))
+            if now >= next_load:
+                loads.append(machine_load())
+                next_load += LOAD_SAMPLE_S
+            time.sleep(min(1.0, max(0.05, min(next_sample, next_load) - time.monotonic())))
         if cell.returncode != 0:
             raise RuntimeError(f"cellguard up exited {cell.returncode}: {(tmp / 'up.log').read_text()[-2000:]}")
         recording = out / "recording.mcap"
         summary = recording_summary(str(recording))
         windows = latency_windows(recording, window_s)
-        seq = sequence_check(recording)
+        for w in windows:
+            w.update(load_in(loads, w["start_wall_s"], w["start_wall_s"] + window_s))
+        seq, recorder_counters = sequence_check(recording)
+        counts = counts_exact(summary, seq, recorder_counters)
     flat = flatness(samples, warmup)
     expected_segments = int(np.ceil(duration_s / split_s))
     report = {
@@ -174,19 +247,25 @@ def run(out_dir: str | Path = RESULTS_DIR, *, soak_hours: float = 1.0, sample_s:
         "samples": samples,
         "latency_windows": windows,
         "p99_drift": (windows[-1]["p99_ms"] / windows[0]["p99_ms"]) if len(windows) > 1 else None,
+        "cellguard_args": " ".join(TUNED_ARGS if tuned else []) or "(none)",
         "sequences": seq,
+        "counts": counts,
         "segments": {"expected": expected_segments, "written": len(summary["segments"]),
                      "unfinished": len(summary["unfinished"])},
     }
     report["targets_met"] = {
         "memory_and_fds_flat": bool(flat) and all(p["flat"] for p in flat.values()),
         "no_latency_drift": report["p99_drift"] is not None and report["p99_drift"] <= P99_DRIFT_LIMIT,
-        "counts_exact": bool(seq) and all(v["missing"] == 0 and v["duplicates"] == 0 for v in seq.values()),
+        "counts_exact": bool(seq) and counts["exact"],
+        "nothing_lost_on_the_bus": bool(seq) and all(v["missing"] == 0 and v["duplicates"] == 0 for v in seq.values()),
         "rotated_as_configured": abs(len(summary["segments"]) - expected_segments) <= 1 and not summary["unfinished"],
     }
     path = Path(out_dir) / "soak.json"
     path.write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
     print(json.dumps({k: report[k] for k in ("soak_hours", "p99_drift", "segments", "targets_met")}, indent=2))
+    for w in windows:
+        print(f"window {w['window']:>3}  n {w['n']:>7}  p50 {w['p50_ms']:.3f}  p99 {w['p99_ms']:.3f} ms  "
+              f"load {w.get('load1_mean', float('nan')):.1f} (max {w.get('load1_max', float('nan')):.1f})")
     return report
 
 
@@ -196,9 +275,11 @@ def main(argv=None) -> int:
     ap.add_argument("--sample-s", type=float, default=60.0)
     ap.add_argument("--window-s", type=float, default=300.0)
     ap.add_argument("--split-s", type=float, default=None)
+    ap.add_argument("--untuned", action="store_true", help="normal scheduling, no CPU latency request")
     ap.add_argument("--out-dir", default=str(RESULTS_DIR))
     args = ap.parse_args(argv)
-    run(args.out_dir, soak_hours=args.soak_hours, sample_s=args.sample_s, window_s=args.window_s, split_s=args.split_s)
+    run(args.out_dir, soak_hours=args.soak_hours, sample_s=args.sample_s, window_s=args.window_s, split_s=args.split_s,
+        tuned=not args.untuned)
     return 0
 
 
