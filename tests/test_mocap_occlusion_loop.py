@@ -29,11 +29,21 @@ def test_two_people_natnet_whole_loop_nearest_then_occluded_hand_grows_and_stops
     assert check_nearest_matches_geometry(records) > 20
     # The report gives the latency from our receive and from the tracker's frame time: NatNet
     # stamps every frame, and the tracker's time (mapped by the windowed-minimum offset) is never
-    # after our receive.
+    # after our receive. The latency from the tracker is there for every measuring actuation
+    # whose human sample is in the recording (a loaded bus drops some on the recorder's link),
+    # wherever the sample sits in log time (the router's arrival time: it can come after).
+    sensor_of = {int(p["header"]["stamp_ns"]): int(p["header"]["sensor_stamp_ns"]) for p in poses}
+    assert all(0 < sensor_ns <= stamp_ns for stamp_ns, sensor_ns in sensor_of.items())
+    measuring = [a for a in by_stream(records, "actuation")
+                 if a["fresh"] and a["trigger"] == "HUMAN" and int(a["origin_stamp_ns"]) > 0]
+    from_tracker_ms = [(int(a["actuated_stamp_ns"]) - sensor_of[int(a["origin_stamp_ns"])]) * 1e-6
+                       for a in measuring if int(a["origin_stamp_ns"]) in sensor_of]
     report = compute_report(str(tmp_path / "run" / "recording.mcap"))
     ours, tracker = report["latency_ms"], report["latency_from_tracker_ms"]
-    assert ours["n"] > 100 and tracker["n"] >= 0.95 * ours["n"], (ours["n"], tracker["n"])
-    assert tracker["min"] >= ours["min"] and tracker["p50"] >= ours["p50"]
+    assert ours["n"] == len(measuring) > 100 and len(from_tracker_ms) > 100
+    assert tracker["n"] == len(from_tracker_ms), (ours["n"], tracker["n"], len(from_tracker_ms))
+    assert (tracker["min"], tracker["max"]) == pytest.approx((min(from_tracker_ms), max(from_tracker_ms)), abs=1e-6)
+    assert tracker["min"] >= ours["min"]
     # The occlusion, in the tracker's time (the server may fall behind on a loaded host and
     # send frames bunched): from the last pose that saw p1's right hand tip. (Not from the first
     # held pose back by its age: a hold age is the longer of the tracker's age and ours, and

@@ -218,7 +218,9 @@ def test_a_damaged_recording_is_read_up_to_the_damage(tmp_path, capsys, damage):
 def test_latency_from_the_tracker_timestamp_starts_at_the_human_samples_sensor_stamp(tmp_path, capsys):
     # Human samples carrying the tracker's frame time (sensor_stamp_ns, mapped to our clock)
     # some time before our receive (stamp_ns); the actuations refer to them by origin_stamp_ns.
-    # Every third sample has no tracker time (a source that stamps none): not counted.
+    # Every third sample has no tracker time (a source that stamps none): not counted. Every
+    # fifth sample is logged after its actuation (log time is the router's arrival time, and a
+    # human sample travels its own link): still counted.
     rng = np.random.default_rng(9)
     lat = rng.gamma(6.0, 0.2, 600)
     behind_ms = rng.uniform(0.1, 3.0, 600)
@@ -231,9 +233,10 @@ def test_latency_from_the_tracker_timestamp_starts_at_the_human_samples_sensor_s
             pose.header.seq, pose.header.stamp_ns, pose.header.source_id = i + 1, origin, "mocap/natnet"
             if i % 3:
                 pose.header.sensor_stamp_ns = origin - int(round(b_ms * 1e6))
-            w.write(PREFIX + "human", pose.SerializeToString(), log_time_ns=origin, publish_time_ns=origin)
             a = actuation(origin)
             a.actuated_stamp_ns = origin + int(round(l_ms * 1e6))
+            logged_ns = a.actuated_stamp_ns + 1_000_000 if i % 5 == 0 else origin
+            w.write(PREFIX + "human", pose.SerializeToString(), log_time_ns=logged_ns, publish_time_ns=origin)
             a.header.seq, a.header.stamp_ns = i + 1, a.actuated_stamp_ns
             w.write(PREFIX + "actuation", a.SerializeToString(), log_time_ns=a.actuated_stamp_ns,
                     publish_time_ns=a.actuated_stamp_ns)

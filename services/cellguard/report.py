@@ -37,8 +37,10 @@ LATENCY_FROM_TRACKER_DEFINITION = (
     "(windowed minimum of receive minus tracker time), so it adds each frame's delay beyond the "
     "least-delayed frame of the window (network, the tracker library's reader), not the tracker's "
     "constant exposure-to-transmit latency, which a one-way clock estimate cannot see")
-# human sample stamp_ns -> sensor_stamp_ns, for the newest samples: an actuation refers to a
-# sample from milliseconds before it, in log-time order
+# human sample stamp_ns -> sensor_stamp_ns, for the newest samples, and the actuations logged
+# before their sample: an actuation refers to a sample from milliseconds before it, but log
+# time is the router's arrival time of each sample, and a human sample can reach the router
+# after the actuation made from it (it travels its own link: up to 68 ms later on a loaded host)
 HUMAN_STAMPS_KEPT = 4096
 
 # hop -> (stage, stamp) at its start, (stage, stamp) at its end; stamps from the Actuation's
@@ -210,7 +212,8 @@ class ReportBuilder:
         kw = {} if exact_cap is None else {"exact_cap": exact_cap}
         self.total = StreamingLatency(**kw)
         self.from_tracker = StreamingLatency(**kw)
-        self.sensor_stamp_ns: dict[int, int] = {}     # human stamp_ns -> sensor_stamp_ns (insertion order)
+        self.sensor_stamp_ns: dict[int, int] = {}     # human stamp_ns -> sensor_stamp_ns, 0: none (insertion order)
+        self.before_human: dict[int, list[int]] = {}  # origin stamp_ns -> actuated_stamp_ns, sample not yet read
         self.human_with_sensor_stamp = 0
         self.hops = {h: StreamingLatency(**kw) for h in HOPS}
         self.buckets = _Buckets(t0_ns, max(0.1, span_s / MAX_BUCKETS))
@@ -240,6 +243,8 @@ class ReportBuilder:
             sensor_ns = self.sensor_stamp_ns.get(msg.origin_stamp_ns)
             if sensor_ns:
                 self.from_tracker.add((msg.actuated_stamp_ns - sensor_ns) * 1e-6)
+            elif sensor_ns is None:                   # its sample may still come (see HUMAN_STAMPS_KEPT)
+                _keep_newest(self.before_human, msg.origin_stamp_ns, []).append(msg.actuated_stamp_ns)
             hops = hops_ms(msg)
             if hops is None:
                 self.hopless += 1
@@ -248,12 +253,13 @@ class ReportBuilder:
                     acc.add(hops[h])
         elif stream == "human":
             h = msg.header
-            if h.sensor_stamp_ns > 0:
+            sensor_ns = max(h.sensor_stamp_ns, 0)
+            _keep_newest(self.sensor_stamp_ns, h.stamp_ns, sensor_ns)
+            actuated = self.before_human.pop(h.stamp_ns, ())
+            if sensor_ns:
                 self.human_with_sensor_stamp += 1
-                kept = self.sensor_stamp_ns
-                kept[h.stamp_ns] = h.sensor_stamp_ns
-                if len(kept) > HUMAN_STAMPS_KEPT:
-                    del kept[next(iter(kept))]
+                for actuated_ns in actuated:
+                    self.from_tracker.add((actuated_ns - sensor_ns) * 1e-6)
         elif stream == "speed_cmd":
             self.buckets.add_command(log_ns, msg)
         elif stream.startswith("health/"):
@@ -337,6 +343,15 @@ def recording_summary(mcap_path) -> dict:
                 metadata.setdefault(name, data)
     return {"counts": dict(sorted(counts.items())), "start_ns": min(starts, default=0),
             "end_ns": max(ends, default=0), "metadata": metadata, "segments": paths, "unfinished": unfinished}
+
+
+def _keep_newest(kept: dict, key, value):
+    """``kept[key]``, set to ``value`` if absent; the oldest entry dropped beyond HUMAN_STAMPS_KEPT."""
+    if key not in kept:
+        kept[key] = value
+        if len(kept) > HUMAN_STAMPS_KEPT:
+            del kept[next(iter(kept))]
+    return kept[key]
 
 
 def _progress(total: int, enabled: bool):
