@@ -20,7 +20,7 @@ MODEL_FILES = ("irb120.urdf", "collision.json")
 
 
 def protos() -> list[str]:
-    """Every .proto under proto/ (the bus messages; the EGM messages for cellguard.egm_feedback),
+    """Every .proto under proto/ (the bus messages; the EGM messages for cellguard.runtime.egm_feedback),
     relative to proto/."""
     root = os.path.join(HERE, PROTO_ROOT)
     return sorted(os.path.relpath(p, root) for p in glob.glob(os.path.join(root, "**", "*.proto"), recursive=True))

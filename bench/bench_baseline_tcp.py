@@ -5,7 +5,7 @@ gateway -> controller (the emulator), and gateway -> joints -> distance for the 
 angles. The stages use cellguard's own stage code (the simulated person and pose builder,
 ``SeparationComputer`` on the robot model, ``Governor``, the wire codec), exchange the same
 protobuf messages, framed ``<u32 length><u8 stream><payload>``, keep only the newest sample of
-each input (ring of depth 1, like ``cellguard.bus.Inbox``), and the gateway repeats the last
+each input (ring of depth 1, like ``cellguard.runtime.bus.Inbox``), and the gateway repeats the last
 command every 10 ms. Every socket (relays and the controller link) has Nagle off
 (TCP_NODELAY, TCP_QUICKACK after reads) or, for the second baseline, on (Linux defaults).
 
@@ -139,9 +139,10 @@ class Inputs:
 # ---- the stages ----
 
 def stage_mocap(a) -> None:
-    from cellguard.messages import Stamper, add_trace, now_ns
+    from cellguard.runtime.messages import Stamper, add_trace, now_ns
     from cellguard_mocap.arm_sources import SimulatedReach
-    from cellguard_mocap.main import MocapSettings, build_pose
+    from cellguard_mocap.main import MocapSettings
+    from cellguard_mocap.pose import build_pose
 
     settings = MocapSettings()
     base = np.eye(4)
@@ -164,7 +165,7 @@ def stage_mocap(a) -> None:
 
 
 def stage_joints(a) -> None:
-    from cellguard.messages import Stamper, add_trace, now_ns
+    from cellguard.runtime.messages import Stamper, add_trace, now_ns
     from cellguard.v1 import messages_pb2 as pb
 
     inputs = Inputs(listener(a.listen_port), a.nagle)
@@ -185,10 +186,10 @@ def stage_joints(a) -> None:
 
 
 def stage_distance(a) -> None:
-    from cellguard.messages import Stamper
-    from cellguard.robot_model import load_robot_model
+    from cellguard.runtime.messages import Stamper
+    from cellguard.core.robot_model import load_robot_model
     from cellguard.v1 import messages_pb2 as pb
-    from cellguard.workspace import Workspace
+    from cellguard.core.workspace import Workspace
     from cellguard_distance.main import DistanceSettings, SeparationComputer
 
     computer = SeparationComputer(Workspace(load_robot_model(None)), DistanceSettings())
@@ -222,10 +223,11 @@ def stage_distance(a) -> None:
 
 def _warm_up(computer) -> None:
     """One distance query before the run, so compiling the kernels is not measured."""
-    from cellguard.messages import Stamper, now_ns
+    from cellguard.runtime.messages import Stamper, now_ns
     from cellguard_distance.main import human_segments
     from cellguard_mocap.arm_sources import SimulatedReach
-    from cellguard_mocap.main import MocapSettings, build_pose
+    from cellguard_mocap.main import MocapSettings
+    from cellguard_mocap.pose import build_pose
 
     pose = build_pose(SimulatedReach().at(0.0), np.eye(4), MocapSettings(), Stamper("warm-up"), now_ns())
     for _ in range(3):
@@ -233,7 +235,7 @@ def _warm_up(computer) -> None:
 
 
 def stage_governor(a) -> None:
-    from cellguard.messages import Stamper, add_trace, now_ns, seal_speed_command
+    from cellguard.runtime.messages import Stamper, add_trace, now_ns, seal_speed_command
     from cellguard.v1 import messages_pb2 as pb
     from cellguard_governor.main import Governor, GovernorSettings
 
@@ -255,8 +257,8 @@ def stage_governor(a) -> None:
 
 
 def stage_gateway(a) -> None:
-    from cellguard import wire
-    from cellguard.messages import Stamper, now_ns
+    from cellguard.runtime import wire
+    from cellguard.runtime.messages import Stamper, now_ns
     from cellguard.v1 import messages_pb2 as pb
 
     inputs = Inputs(listener(a.listen_port), a.nagle)
@@ -378,7 +380,7 @@ def _wait_line(proc, prefix: str, timeout_s: float = 60.0) -> str:
 
 def run_baseline(out_dir: str, *, nagle: bool, rate_hz: float, samples: int) -> dict:
     """One run of the relay chain; latency summary plus counts."""
-    from cellguard.latency import summarize_ms
+    from cellguard.telemetry.latency import summarize_ms
 
     os.makedirs(out_dir, exist_ok=True)
     py = sys.executable

@@ -5,7 +5,7 @@
 embedded router, every service, the emulator) is read from /proc: CPU time (user + system, all
 threads) as a share of one CPU, and context switches per second (all threads). Run twice in
 one go: as cellguard runs (Zenoh's default runtime, two receive worker threads) and with one
-receive worker (``ZENOH_RUNTIME``), the alternative weighed in ``cellguard.bus``.
+receive worker (``ZENOH_RUNTIME``), the alternative weighed in ``cellguard.runtime.bus``.
 
 Writes ``bench/results/cpu_cell.json``.
 """

@@ -34,8 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cellguard.robot_model import load_robot_model
-from cellguard.workspace import HumanSegment, Workspace
+from cellguard.core.robot_model import load_robot_model
+from cellguard.core.workspace import HumanSegment, Workspace
 
 REPO = Path(__file__).resolve().parent.parent
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
@@ -107,7 +107,7 @@ class PaperBaseline:
         fcl = self.fcl
         poses = self.chain.link_poses(q)
         humans = []
-        from cellguard.geometry import z_axis_frame
+        from cellguard.core.geometry import z_axis_frame
 
         for s in segs:
             f = z_axis_frame(s.a, s.b)

@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from cellguard.messages import Stamper, seal_speed_command
+from cellguard.runtime.messages import Stamper, seal_speed_command
 from cellguard.v1 import messages_pb2 as pb
 
 TARGET_P99_MS = 0.2
@@ -29,8 +29,8 @@ def _free_port() -> int:
 
 
 def _session(endpoint: str):
-    from cellguard.bus import open_session
-    from cellguard.config import BusSettings
+    from cellguard.runtime.bus import open_session
+    from cellguard.runtime.config import BusSettings
 
     return open_session(BusSettings(mode="router", listen=(endpoint,)))
 

@@ -56,7 +56,7 @@ def _distances(n: int) -> np.ndarray:
 
 
 def _separations(n: int, t0: int, *, with_points: bool):
-    from cellguard.messages import Stamper
+    from cellguard.runtime.messages import Stamper
     from cellguard.v1 import messages_pb2 as pb
 
     st = Stamper("distance")
@@ -74,7 +74,7 @@ def _separations(n: int, t0: int, *, with_points: bool):
 
 
 def _time_decisions(gov, seps, *, robot=None, human=None) -> dict:
-    from cellguard.messages import Stamper
+    from cellguard.runtime.messages import Stamper
     from cellguard.v1 import messages_pb2 as pb
 
     rs_st = Stamper("joints")
@@ -112,7 +112,7 @@ def _time_robot_states(gov, n: int, t0: int) -> dict:
     """on_robot_state per call, joints moving along the emulator's trajectory at 100 %, one
     separation (far: 100 %) after each so that commands exist; the first 1.5 s (the grace)
     are not timed."""
-    from cellguard.messages import Stamper
+    from cellguard.runtime.messages import Stamper
     from cellguard.v1 import messages_pb2 as pb
     from cellguard_emulator.trajectory import PickPlaceTrajectory
 
@@ -144,9 +144,9 @@ def _time_robot_states(gov, n: int, t0: int) -> dict:
 
 
 def _time_cycles(gov, seps) -> dict:
-    from cellguard.bus import Received
-    from cellguard.messages import Stamper, add_trace, decode_received, seal_speed_command
-    from cellguard.streams import encoding_for
+    from cellguard.runtime.bus import Received
+    from cellguard.runtime.messages import Stamper, add_trace, decode_received, seal_speed_command
+    from cellguard.runtime.streams import encoding_for
     from cellguard.v1 import messages_pb2 as pb
 
     enc = encoding_for(pb.Separation)
@@ -171,9 +171,9 @@ def _time_cycles(gov, seps) -> dict:
 
 
 def run(results_dir: str, *, n: int = int(os.environ.get("CELLGUARD_BENCH_GOVERNOR_N", "20000"))) -> dict:
-    from cellguard.robot_model import load_robot_model
+    from cellguard.core.robot_model import load_robot_model
     from cellguard.v1 import messages_pb2 as pb
-    from cellguard.workspace import Workspace
+    from cellguard.core.workspace import Workspace
     from cellguard_governor.governor import Governor
     from cellguard_governor.settings import GovernorSettings
 

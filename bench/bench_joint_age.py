@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cellguard import joint_sources, wire
+from cellguard.runtime import joint_sources, wire
 from cellguard_abb_gateway.controller_link import ControllerLink
 from cellguard_abb_gateway.egm_link import EgmReceiver
 from cellguard_emulator import Emulator, EmulatorConfig

@@ -59,7 +59,7 @@ def run_loop(out_dir: str, *, rate_hz: float, duration_s: float, rerun: bool = F
 
 def backlog(out_dir: str, report: dict) -> dict:
     """Is a backlog growing? Median latency of the last tenth vs the first tenth of the run."""
-    from cellguard.report import analyse
+    from cellguard.tools.report import analyse
 
     _, series = analyse(os.path.join(out_dir, "recording.mcap"))
     s = series["latency"]

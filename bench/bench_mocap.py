@@ -68,9 +68,9 @@ def adapter(decoder: str, *, rate_hz: float = 360.0, seconds: float = 10.0) -> d
     sys.path.insert(0, str(TESTS))
     from natnet_server import body_map
 
-    from cellguard.config import BusSettings
-    from cellguard.messages import Stamper
-    from cellguard.service import ServiceRuntime
+    from cellguard.runtime.config import BusSettings
+    from cellguard.runtime.messages import Stamper
+    from cellguard.runtime.service import ServiceRuntime
     from cellguard_mocap.main import MocapSettings
     from cellguard_mocap.tracker_backends import make_backend
     from cellguard_mocap.tracker_source import FrameHandler, make_builder
@@ -132,9 +132,9 @@ def _body_template():
 
 def distance(cycles: int = 2000, seed: int = 11) -> dict:
     from bench.bench_distance import _cycles
-    from cellguard.body import HIP_CENTRE, SEGMENTS, DEFAULT_RADII_M, segment_kind
-    from cellguard.robot_model import load_robot_model
-    from cellguard.workspace import HumanSegment, Workspace
+    from cellguard.core.body import HIP_CENTRE, SEGMENTS, DEFAULT_RADII_M, segment_kind
+    from cellguard.core.robot_model import load_robot_model
+    from cellguard.core.workspace import HumanSegment, Workspace
 
     if not REFERENCE_URDF.exists():
         return {"skipped": f"reference CAD not found at {REFERENCE_URDF}"}
@@ -188,7 +188,7 @@ def loop(*, rate_hz: float = 360.0, seconds: float = 20.0) -> dict:
     sys.path.insert(0, str(TESTS))
     from natnet_server import body_map
 
-    from cellguard.report import compute_report
+    from cellguard.tools.report import compute_report
 
     proc, group, port, command_port = _server(rate_hz, seconds + 60)
     with tempfile.TemporaryDirectory(prefix="bench-mocap-loop-") as tmp:

@@ -14,7 +14,7 @@ Rounds alternate single, multi, single, multi ... in the same run, so both layou
 same machine load. In each, the recorder starts once the robot runs and records for
 ``CELLGUARD_BENCH_MULTIHOST_S`` seconds (default 30) per round (``CELLGUARD_BENCH_MULTIHOST_ROUNDS``,
 default 2). Latency: every fresh, human-triggered actuation record, from the human sample's
-stamp to right after the bytes went to the controller (cellguard.report). Target: the
+stamp to right after the bytes went to the controller (cellguard.tools.report). Target: the
 multi-host latency within 1.3 times the single-host one (mean, p50 and p99, pooled over rounds).
 
 Needs root, ip netns and zenohd; without them the result says why and nothing is measured.
@@ -52,7 +52,8 @@ def _stats(values) -> dict:
 
 
 def _latencies(mcap_path: Path) -> tuple[list[float], dict[str, list[float]]]:
-    from cellguard.report import hops_ms, iter_recording, sensing_to_actuation_ms
+    from cellguard.telemetry.hops import hops_ms, sensing_to_actuation_ms
+    from cellguard.tools.report import iter_recording
 
     total, hops = [], {}
     for _stream, _topic, msg, _t in iter_recording(str(mcap_path), streams={"actuation"}):

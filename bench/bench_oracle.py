@@ -1,7 +1,7 @@
 """The oracle over the whole suite, beside the laws' recorded results (``make bench ARGS=oracle``).
 
 For every scenario of the default suite (all 167 unless ``CELLGUARD_BENCH_SCENARIOS`` names a
-subset or patterns) the offline oracle (``cellguard.scenarios.oracle``) plans the robot's
+subset or patterns) the offline oracle (``cellguard.tools.scenarios.oracle``) plans the robot's
 speed knowing the scripted person's whole motion, over the window the laws' runs had in
 ``bench/results/scenarios_full.json`` (``CELLGUARD_BENCH_ORACLE_AGAINST=FILE`` for another
 results file; a scenario it lacks gets the script's duration plus the suite's tail). Writes
@@ -24,11 +24,11 @@ RUN_BY_DEFAULT = False     # six minutes of CPU; named when wanted
 
 
 def run(results_dir: str) -> dict:
-    from cellguard.scenarios.motion import ArmScript
-    from cellguard.scenarios.oracle import OracleLimits, oracle
-    from cellguard.scenarios.plan import Program
-    from cellguard.scenarios.runner import prepare
-    from cellguard.scenarios.suite import load_suite
+    from cellguard_mocap.motion import ArmScript
+    from cellguard.tools.scenarios.oracle import OracleLimits, oracle
+    from cellguard.tools.scenarios.plan import Program
+    from cellguard.tools.scenarios.runner import prepare
+    from cellguard.tools.scenarios.suite import load_suite
 
     suite = load_suite(os.environ.get("CELLGUARD_BENCH_SUITE") or None)
     what = os.environ.get("CELLGUARD_BENCH_SCENARIOS", "all")

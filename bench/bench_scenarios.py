@@ -1,7 +1,7 @@
 """Closed-loop safety scenarios: the suite under every speed law (``make bench``).
 
 Runs the default suite's ``default`` subset (24 scenarios, listed in
-services/cellguard/scenarios/suites/default.yaml) under each law of the suite, one whole cell
+services/cellguard/tools/scenarios/suites/default.yaml) under each law of the suite, one whole cell
 at a time, and writes ``scenarios.json`` and ``scenarios.md`` here; the runs, recordings and
 plots go to ``scenarios_runs/`` next to them. Environment:
 
@@ -22,8 +22,8 @@ from pathlib import Path
 
 
 def run(results_dir: str) -> dict:
-    from cellguard.scenarios.cli import run_selection
-    from cellguard.scenarios.suite import load_suite
+    from cellguard.tools.scenarios.cli import run_selection
+    from cellguard.tools.scenarios.suite import load_suite
 
     suite = load_suite(os.environ.get("CELLGUARD_BENCH_SUITE") or None)
     what = os.environ.get("CELLGUARD_BENCH_SCENARIOS", "default")

@@ -124,7 +124,8 @@ def flatness(samples: list[dict], warmup: int) -> dict:
 
 
 def latency_windows(recording: Path, window_s: float) -> list[dict]:
-    from cellguard.report import iter_recording, sensing_to_actuation_ms
+    from cellguard.telemetry.hops import sensing_to_actuation_ms
+    from cellguard.tools.report import iter_recording
 
     by_window: dict[int, list] = {}
     t0 = None
@@ -148,7 +149,7 @@ def sequence_check(recording: Path) -> tuple[dict, dict]:
     first and the last one recorded (0 everywhere: nothing lost on the way to the file), also
     counted up to the recorder's last health message (``missing_before_last_health``); and that
     message's counters (the recorder's own ``missed.<stream>``)."""
-    from cellguard.report import iter_recording
+    from cellguard.tools.report import iter_recording
 
     seqs: dict[tuple, list] = {}
     recorder_counters: dict = {}
@@ -195,7 +196,7 @@ def counts_exact(summary: dict, seq: dict, recorder_counters: dict) -> dict:
 def run(out_dir: str | Path = RESULTS_DIR, *, soak_hours: float = 1.0, sample_s: float = 60.0,
         window_s: float = 300.0, split_s: float | None = None, tuned: bool = True) -> dict:
     from bench.bench_loop import TUNED_ARGS
-    from cellguard.report import recording_summary
+    from cellguard.tools.report import recording_summary
 
     duration_s = soak_hours * 3600.0
     split_s = split_s or max(60.0, duration_s / 6)

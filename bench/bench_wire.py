@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cellguard import wire
+from cellguard.runtime import wire
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 PAPER_MS = {"mean": 6.13, "p95": 9.64, "p99": 11.10, "p99_99": 14.08, "max": 389.6}

@@ -40,9 +40,9 @@ from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from cellguard import wire
-from cellguard.messages import Stamper, seal_speed_command
-from cellguard.streams import encoding_for, key
+from cellguard.runtime import wire
+from cellguard.runtime.messages import Stamper, seal_speed_command
+from cellguard.runtime.streams import encoding_for, key
 from cellguard.v1 import messages_pb2 as pb
 
 PREFIX = "cellguard/@v1/cell1/irb120/"
@@ -195,8 +195,8 @@ def run_campaign(*, frames: int = 100_000, commands: int = 20_000, seed: int = 1
                  workdir: str | Path = "/tmp", command_rate_hz: float = 1000.0, log=print) -> dict:
     """The campaign; a report with the expected and observed counts and ``failures`` (empty
     when every property held)."""
-    from cellguard.bus import open_session
-    from cellguard.config import BusSettings
+    from cellguard.runtime.bus import open_session
+    from cellguard.runtime.config import BusSettings
 
     rng = random.Random(seed)
     endpoint = f"tcp/127.0.0.1:{_free_port()}"

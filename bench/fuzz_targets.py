@@ -8,12 +8,12 @@ The outcome names how the input was answered: ``valid`` or ``refused:<why>``, so
 is counted and its safe outcome is known.
 
 Targets:
-- ``wire``: ``cellguard.wire.FrameParser`` as the gateway runs it (JOINT_POSITION expected) and
+- ``wire``: ``cellguard.runtime.wire.FrameParser`` as the gateway runs it (JOINT_POSITION expected) and
   as the controller emulator runs it (speed frames expected), fed in fuzzer-chosen chunks.
   Properties: never raises; each frame returned is byte-exact in the input and in range; no
   error is counted exactly when the input is whole valid or skippable frames; once broken, it
   returns nothing.
-- ``protobuf``: ``cellguard.messages.decode`` for every stream's message type (the first byte
+- ``protobuf``: ``cellguard.runtime.messages.decode`` for every stream's message type (the first byte
   picks the stream), then the consumer's own checks where a decision follows: a separation
   through the governor (``on_separation``: any command above 0 % needs a valid, fresh, finite
   separation) and a joint sample through the joints service's checker (finite, in limits).
@@ -31,10 +31,10 @@ import struct
 import time
 from functools import lru_cache
 
-from cellguard import wire
-from cellguard.bus import Received
-from cellguard.messages import MessageError, check_speed_command, decode, seal_speed_command
-from cellguard.streams import STREAM_TYPES, encoding_for, key
+from cellguard.runtime import wire
+from cellguard.runtime.bus import Received
+from cellguard.runtime.messages import MessageError, check_speed_command, decode, seal_speed_command
+from cellguard.runtime.streams import STREAM_TYPES, encoding_for, key
 from cellguard.v1 import messages_pb2 as pb
 
 TARGETS = ("wire", "protobuf", "gate")
@@ -100,7 +100,7 @@ def check_wire(data: bytes) -> str:
 
 @lru_cache(maxsize=1)
 def _joint_checker():
-    from cellguard.robot_model import load_robot_model
+    from cellguard.core.robot_model import load_robot_model
     from cellguard_joints.main import JointChecker, JointsSettings
 
     chain = load_robot_model(None).chain
@@ -111,7 +111,7 @@ def _joint_checker():
 def _running_governor():
     """A governor that has run on valid separations until it commands RUN (its restart hold
     passed), and the time of its last decision: each fuzzed separation meets a moving robot."""
-    from cellguard.messages import Stamper
+    from cellguard.runtime.messages import Stamper
     from cellguard_governor.governor import Governor
     from cellguard_governor.settings import GovernorSettings
 
@@ -134,7 +134,7 @@ def _governor_decision(sep: pb.Separation, flags: int) -> str:
     valid, fresh, finite separation."""
     import copy
 
-    from cellguard.speed_law import lasota_override_percent
+    from cellguard.core.speed_law import lasota_override_percent
 
     base, last_ns, last_seq = _running_governor()
     gov = copy.deepcopy(base)
@@ -264,7 +264,7 @@ def seed_inputs() -> dict[str, list[bytes]]:
     import json
     from pathlib import Path
 
-    from cellguard.messages import Stamper
+    from cellguard.runtime.messages import Stamper
 
     vectors = json.loads((Path(__file__).resolve().parents[1] / "proto" / "wire_vectors.json").read_text())
     seeds: dict[str, list[bytes]] = {t: [] for t in TARGETS}

@@ -19,7 +19,7 @@ MODULE CgSpeedServer
     ! Research grade. This is NOT a certified safety function.
 
     ! ------------------------------------------------------------ protocol constants
-    ! Must equal services/cellguard/wire.py (checked by tests/test_rapid_static.py).
+    ! Must equal services/cellguard/runtime/wire.py (checked by tests/test_rapid_static.py).
     CONST num CG_MSG_JOINT_POSITION := 10;
     CONST num CG_MSG_SPEED := 1310;
     CONST num CG_MSG_CONTROLLER_STATUS := 1311;
@@ -119,7 +119,7 @@ MODULE CgSpeedServer
     LOCAL VAR rawbytes cg_rx;
     LOCAL VAR num cg_q_rad{10};
 
-    ! Fields of the last received speed frame (names as in cellguard.wire.SPEED_LAYOUT).
+    ! Fields of the last received speed frame (names as in cellguard.runtime.wire.SPEED_LAYOUT).
     LOCAL VAR num cg_rx_length := 0;
     LOCAL VAR num cg_rx_msg_type := 0;
     LOCAL VAR num cg_rx_comm_type := 0;
@@ -415,7 +415,7 @@ MODULE CgSpeedServer
         RETURN;
     ENDPROC
 
-    ! The sequence rule (cellguard.wire.sequence_is_newer): seq is ahead of last by less than
+    ! The sequence rule (cellguard.runtime.wire.sequence_is_newer): seq is ahead of last by less than
     ! CG_SEQ_WINDOW counting modulo 2^31, so the gateway's wrap from CG_INT32_MAX to 0 goes on
     ! (after 49.7 days at 500 frames/s) while a repeated or older number is refused. A dnum is
     ! exact far beyond these sums.

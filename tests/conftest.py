@@ -42,8 +42,8 @@ PREFIX = "cellguard/@v1/cell1/irb120/"
 
 def open_router(endpoint: str):
     """A Zenoh router for a test, configured as cellguard's own sessions are (same transport)."""
-    from cellguard.bus import open_session
-    from cellguard.config import BusSettings
+    from cellguard.runtime.bus import open_session
+    from cellguard.runtime.config import BusSettings
 
     return open_session(BusSettings(mode="router", listen=(endpoint,)))
 

@@ -3,7 +3,7 @@
 import socket
 import time
 
-from cellguard import wire
+from cellguard.runtime import wire
 
 
 class FakeControllerPeer:

@@ -631,8 +631,8 @@ class MultiHostCell:
         import json5
         import zenoh
 
-        from cellguard.bus import zenoh_config
-        from cellguard.config import BusSettings
+        from cellguard.runtime.bus import zenoh_config
+        from cellguard.runtime.config import BusSettings
         from conftest import HealthWatch
 
         # As a service on the compute PC would be configured (same transport as the router).
@@ -788,8 +788,8 @@ def _rogue_main(argv: list[str]) -> int:
 
     import zenoh
 
-    from cellguard.messages import Stamper, seal_speed_command
-    from cellguard.streams import encoding_for, key
+    from cellguard.runtime.messages import Stamper, seal_speed_command
+    from cellguard.runtime.streams import encoding_for, key
     from cellguard.v1 import messages_pb2 as pb
 
     p = argparse.ArgumentParser(prog="netns.py rogue")

@@ -16,7 +16,7 @@ import threading
 import numpy as np
 import pytest
 
-from cellguard import joint_sources, wire
+from cellguard.runtime import joint_sources, wire
 from cellguard_abb_gateway.main import OwnSequence
 from cellguard_emulator.abb_driver_state_server import (
     AbbDriverStateServer,
@@ -27,7 +27,7 @@ from cellguard_emulator.abb_driver_state_server import (
     robot_status_frame,
 )
 from cellguard_joints.main import JointChecker, uncouple_j23
-from cellguard.messages import MessageError
+from cellguard.runtime.messages import MessageError
 from cellguard.v1 import messages_pb2 as pb
 from fetched_sources import build_simple_message_probe
 

@@ -11,8 +11,8 @@ import time
 
 import pytest
 
-from cellguard import wire
-from cellguard.messages import Stamper, seal_speed_command
+from cellguard.runtime import wire
+from cellguard.runtime.messages import Stamper, seal_speed_command
 from cellguard.v1 import messages_pb2 as pb
 from controller_peer import FakeControllerPeer
 from conftest import PREFIX, HealthWatch, Services, free_port, open_router

@@ -1,11 +1,11 @@
-"""The body map and the tracker adapter's pure logic (no bus): cellguard.body, cellguard_mocap.tracker."""
+"""The body map and the tracker adapter's pure logic (no bus): cellguard.core.body, cellguard_mocap.tracker."""
 
 import math
 
 import numpy as np
 import pytest
 
-from cellguard.body import (
+from cellguard.core.body import (
     BODY_POINTS,
     DEFAULT_RADII_M,
     SEGMENT_NAMES,
@@ -13,7 +13,7 @@ from cellguard.body import (
     envelope_reach_m,
     parse_body_map,
 )
-from cellguard.messages import Stamper
+from cellguard.runtime.messages import Stamper
 from cellguard_mocap.tracker import ClockOffset, FrameOrder, PoseBuilder, TrackerFrame
 
 FULL = {p: f"A_{p}" for p in BODY_POINTS}
@@ -78,7 +78,7 @@ def test_a_rigid_body_the_tracker_does_not_offer_is_refused_with_the_offered_nam
 
 
 def test_a_labelled_marker_is_a_body_point_and_one_the_tracker_lacks_is_refused_with_its_markers():
-    from cellguard.body import marker_key
+    from cellguard.core.body import marker_key
 
     bm = parse_body_map({"alice": {"right_elbow": {"marker": "alice/RElb"}, "right_wrist": "RWrist"}})
     assert bm.markers() == (marker_key("alice", "RElb"),)
@@ -215,7 +215,7 @@ def test_unknown_rigid_bodies_are_counted_once():
 def test_calibrate_body_scales_the_table_by_the_persons_lengths(tmp_path):
     import io
 
-    from cellguard.calibrate_body import main
+    from cellguard.tools.calibrate_body import main
 
     rng = np.random.default_rng(7)
     rows = ["time_s,right_shoulder_x,right_shoulder_y,right_shoulder_z,right_elbow_x,right_elbow_y,right_elbow_z,"

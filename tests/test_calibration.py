@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cellguard.calibration import (
+from cellguard.tools.calibration import (
     ARM_COLUMNS,
     FRAME_COLUMNS,
     CalibrationError,
@@ -22,7 +22,7 @@ from cellguard.calibration import (
     main_calibrate_frame,
     segments_from_markers,
 )
-from cellguard.geometry import InvalidInput
+from cellguard.core.geometry import InvalidInput
 
 
 def random_rotation(rng):

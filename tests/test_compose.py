@@ -162,8 +162,8 @@ def host_config(name, secure=False):
 @pytest.mark.parametrize("secure", [False, True], ids=["plain", "secure"])
 @pytest.mark.parametrize("host", HOSTS)
 def test_host_config_is_a_client_with_explicit_endpoint_and_zenoh_accepts_it(host, secure):
-    from cellguard.bus import zenoh_config
-    from cellguard.config import BusSettings
+    from cellguard.runtime.bus import zenoh_config
+    from cellguard.runtime.config import BusSettings
 
     conf = host_config(host, secure)
     z = conf["zenoh"]
@@ -176,7 +176,7 @@ def test_host_config_is_a_client_with_explicit_endpoint_and_zenoh_accepts_it(hos
 
 def test_every_end_of_a_link_agrees_on_the_transport():
     """zenoh 1.10: with one end LowLatency and the other not, a stream stalled within seconds."""
-    from cellguard.bus import TRANSPORT_DEFAULTS
+    from cellguard.runtime.bus import TRANSPORT_DEFAULTS
 
     want = TRANSPORT_DEFAULTS["transport"]["unicast"]
     for path in ("deploy/zenohd.json5", "deploy/secure/zenohd.json5"):

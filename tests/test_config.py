@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from cellguard.config import BusSettings, ConfigError, load_settings, parse_service_args
+from cellguard.runtime.config import BusSettings, ConfigError, load_settings, parse_service_args
 from cellguard_governor.main import GovernorSettings
 from cellguard_mocap.main import MocapSettings
 
@@ -79,7 +79,7 @@ def test_cpu_latency_request(tmp_path, monkeypatch):
     import logging
     import struct
 
-    from cellguard.service import request_cpu_latency
+    from cellguard.runtime.service import request_cpu_latency
 
     monkeypatch.delenv("CELLGUARD_CPU_LATENCY_US", raising=False)
     bus, _ = parse_service_args("mocap", MocapSettings, ["--cpu-latency-us", "0"])

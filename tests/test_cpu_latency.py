@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from cellguard.launcher import _cpu_list, up
-from cellguard.service import CPU_RESUME_LATENCY_PATH, PerCpuLatency
+from cellguard.tools.launcher import _cpu_list, up
+from cellguard.runtime.service import CPU_RESUME_LATENCY_PATH, PerCpuLatency
 from conftest import free_port, venv_bin
 
 LOG = logging.getLogger("test")

@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cellguard.egm_feedback import EgmError, EgmSequence, decode_egm_robot, encode_egm_robot
+from cellguard.runtime.egm_feedback import EgmError, EgmSequence, decode_egm_robot, encode_egm_robot
 from cellguard_abb_gateway.egm_link import EgmReceiver
 from cellguard_emulator import Emulator, EmulatorConfig
 from cellguard_emulator.egm_stream import EgmStreamer, check_sample_period_s

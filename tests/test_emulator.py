@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cellguard import wire
+from cellguard.runtime import wire
 from cellguard_emulator import (
     IRB120,
     Emulator,

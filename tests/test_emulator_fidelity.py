@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from cellguard import wire
+from cellguard.runtime import wire
 from cellguard_emulator import IRB120, Emulator, EmulatorConfig, EmulatorState, PickPlaceTrajectory, RobotDynamics
 from cellguard_emulator.braking import (
     DEFAULT_LATENCY_S,
@@ -246,7 +246,7 @@ def _record(emu, client, actions, *, duration_s: float, sample_s: float = 0.005)
 def _governor_replay(statuses, t0_mono: float, duration_s: float):
     """The governor (paper law, person far away: RUN 100 %) fed the emulator's own status frames,
     through the gateway's conversion, at the times they arrived. Returns what it answered."""
-    from cellguard.messages import Stamper
+    from cellguard.runtime.messages import Stamper
     from cellguard_abb_gateway.main import controller_status_message
     from cellguard_governor.governor import Governor
     from cellguard_governor.settings import GovernorSettings

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from cellguard import wire
+from cellguard.runtime import wire
 from cellguard_emulator import Emulator, EmulatorConfig, EmulatorState, StopReason
 from cellguard_emulator.rapid_task import POLL_S, RapidClock, RapidLogic, ServerTiming, rapid_num
 from test_emulator import Client, _wait

@@ -7,8 +7,8 @@ import random
 import numpy as np
 import pytest
 
-from cellguard.body import BODY_POINTS, SEGMENTS, envelope_reach_m, parse_body_map
-from cellguard.messages import Stamper
+from cellguard.core.body import BODY_POINTS, SEGMENTS, envelope_reach_m, parse_body_map
+from cellguard.runtime.messages import Stamper
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_mocap.fixed_layout import FixedDoubleLayout, LayoutError
 from cellguard_mocap.tracker import PoseBuilder, TrackerFrame
@@ -83,7 +83,7 @@ def _model_pose(spec, base_from_mocap, history, *, hold_speed_mps=2.0):
             a, b = SEGMENTS[seg]
             hold = max(age[a], age[b])
             out[person, seg] = (pos[a], pos[b], dict(pm.radii_m)[seg] + hold_speed_mps * hold, hold)
-        from cellguard.body import envelope_anchor
+        from cellguard.core.body import envelope_anchor
         anchor = envelope_anchor(pm)
         if anchor:
             hold = age[anchor]

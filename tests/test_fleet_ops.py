@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from cellguard.fleet import NODES_FILE, RECORDERS_FILE, InventoryError, load_inventory, targets
+from cellguard.tools.fleet import NODES_FILE, RECORDERS_FILE, InventoryError, load_inventory, targets
 from conftest import REPO, Services, free_port, open_router, venv_bin
 
 INVENTORY = REPO / "deploy" / "fleet" / "inventory.yaml"

@@ -47,7 +47,7 @@ def test_corrupted_inputs_are_refused():
     """A bit flipped in a sealed command, a NaN in a joint frame, a wrong length: refused."""
     import struct
 
-    from cellguard import wire
+    from cellguard.runtime import wire
 
     gate_seed = seed_inputs()["gate"][1]
     body = bytearray(gate_seed)
@@ -81,7 +81,7 @@ def test_a_flip_that_decodes_to_the_same_command_is_the_same_command():
     when it reads a uint32: the command decoded is the very one the governor sealed. The CRC
     guards the command, not its encoding; this case stays taken, and any flip that changes
     the command is refused."""
-    from cellguard.messages import Stamper, check_speed_command, decode, seal_speed_command
+    from cellguard.runtime.messages import Stamper, check_speed_command, decode, seal_speed_command
     from cellguard.v1 import messages_pb2 as pb
 
     stamper, stamp_ns = Stamper("governor"), 1_797_000_000_000_000_000

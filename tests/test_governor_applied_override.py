@@ -5,7 +5,7 @@ the controller's reaction time. Simulated time, no bus."""
 
 import math
 
-from cellguard.messages import Stamper
+from cellguard.runtime.messages import Stamper
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_governor.governor import Governor
 from cellguard_governor.settings import GovernorSettings

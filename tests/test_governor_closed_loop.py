@@ -9,9 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from cellguard.messages import Stamper, set_vec3
+from cellguard.runtime.messages import Stamper, set_vec3
 from cellguard.v1 import messages_pb2 as pb
-from cellguard.workspace import HumanSegment
+from cellguard.core.workspace import HumanSegment
 from cellguard_governor.governor import Governor
 from cellguard_governor.settings import GovernorSettings
 
@@ -21,8 +21,8 @@ T0_NS = 1_700_000_000_000_000_000
 
 @pytest.fixture(scope="module")
 def world():
-    from cellguard.robot_model import load_robot_model
-    from cellguard.workspace import Workspace
+    from cellguard.core.robot_model import load_robot_model
+    from cellguard.core.workspace import Workspace
 
     model = load_robot_model()
     return model, Workspace(model)

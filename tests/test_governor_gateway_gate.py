@@ -3,9 +3,9 @@ masquerade and repetition, tested in test_messages.py)."""
 
 import pytest
 
-from cellguard.bus import Received
-from cellguard.messages import MessageError, Stamper, now_ns, seal_speed_command
-from cellguard.streams import encoding_for
+from cellguard.runtime.bus import Received
+from cellguard.runtime.messages import MessageError, Stamper, now_ns, seal_speed_command
+from cellguard.runtime.streams import encoding_for
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_abb_gateway.main import CommandGate
 

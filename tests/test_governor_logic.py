@@ -6,12 +6,12 @@ import math
 import numpy as np
 import pytest
 
-from cellguard.messages import Stamper
-from cellguard.speed_law import lasota_override_percent
+from cellguard.runtime.messages import Stamper
+from cellguard.core.speed_law import lasota_override_percent
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_governor.governor import Governor
 from cellguard_governor.settings import GovernorSettings
-from cellguard.config import ConfigError
+from cellguard.runtime.config import ConfigError
 
 T0 = 1_700_000_000_000_000_000
 MS = 1_000_000
@@ -341,14 +341,14 @@ def test_settings_refused_with_reason():
 # ---------------------------------------------------------------- robot model: iso15066, look-ahead
 @pytest.fixture(scope="module")
 def model():
-    from cellguard.robot_model import load_robot_model
+    from cellguard.core.robot_model import load_robot_model
 
     return load_robot_model()
 
 
 @pytest.fixture(scope="module")
 def workspace(model):
-    from cellguard.workspace import Workspace
+    from cellguard.core.workspace import Workspace
 
     return Workspace(model)
 
@@ -516,7 +516,7 @@ def test_lookahead_geometric_needs_fresh_human_and_predicts(model, workspace):
     f.step()
     f.robot(np.zeros(6), np.zeros(6))
     f.human(ARM)
-    from cellguard.workspace import HumanSegment
+    from cellguard.core.workspace import HumanSegment
 
     segs = [HumanSegment(n, np.array(a), np.array(b), r) for n, a, b, r in ARM]
     d0 = workspace.min_distance(np.zeros(6), segs).distance_m
@@ -581,7 +581,7 @@ def test_unknown_robot_body_is_invalid_not_internal(model):
 
 
 def test_lookahead_extrapolates_the_measured_human_velocity(model, workspace):
-    from cellguard.workspace import HumanSegment
+    from cellguard.core.workspace import HumanSegment
 
     s = GovernorSettings(lookahead=True, lookahead_method="geometric", lookahead_horizon_s=0.2, lookahead_steps=4,
                          human_prediction="extrapolate", human_speed="measured", **PAPER)

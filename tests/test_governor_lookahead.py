@@ -6,13 +6,13 @@ import math
 import numpy as np
 import pytest
 
-from cellguard.lookahead import HumanMotion, RobotMotion, bound_min_separation_m, geometric_min_separation_m
-from cellguard.workspace import HumanSegment
+from cellguard.core.lookahead import HumanMotion, RobotMotion, bound_min_separation_m, geometric_min_separation_m
+from cellguard.core.workspace import HumanSegment
 
 
 @pytest.fixture(scope="module")
 def model():
-    from cellguard.robot_model import load_robot_model
+    from cellguard.core.robot_model import load_robot_model
 
     return load_robot_model()
 
@@ -77,7 +77,7 @@ def test_human_motion_estimate_over_a_window():
 
 
 def test_geometric_prediction_is_below_brute_force_minimum(model, motion):
-    from cellguard.workspace import Workspace
+    from cellguard.core.workspace import Workspace
 
     ws = Workspace(model)
     q = np.array([0.0, 0.3, 0.2, 0.0, 0.8, 0.0])

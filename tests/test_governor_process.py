@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from cellguard.messages import Stamper
+from cellguard.runtime.messages import Stamper
 from cellguard.v1 import messages_pb2 as pb
 from conftest import PREFIX, HealthWatch, Services, free_port, open_router, venv_bin
 

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from cellguard.iso15066 import iso_override
-from cellguard.messages import Stamper
-from cellguard.speed_law import lasota_override_percent
+from cellguard.core.iso15066 import iso_override
+from cellguard.runtime.messages import Stamper
+from cellguard.core.speed_law import lasota_override_percent
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_governor.governor import Governor
 from cellguard_governor.settings import GovernorSettings
@@ -121,7 +121,7 @@ def test_lasota_never_above_the_law_and_stops_at_once(evs, kw):
 
 @pytest.fixture(scope="module")
 def model():
-    from cellguard.robot_model import load_robot_model
+    from cellguard.core.robot_model import load_robot_model
 
     return load_robot_model()
 

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cellguard.messages import Stamper
+from cellguard.runtime.messages import Stamper
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_governor.governor import Governor
 from cellguard_governor.settings import GovernorSettings
@@ -35,7 +35,7 @@ def closed_loop(*, ignore_at_s=None, duration_s=8.0):
     """The governor driving the emulator's dynamics: a stop command is StopMove, a run command
     SpeedRefresh (when its value changes) and StartMove. Returns (governor, dynamics, log of
     (t, path speed fraction, command))."""
-    from cellguard.robot_model import load_robot_model
+    from cellguard.core.robot_model import load_robot_model
     from cellguard_emulator.dynamics import DynamicsConfig, RobotDynamics
     from cellguard_emulator.trajectory import PickPlaceTrajectory
 
@@ -115,7 +115,7 @@ def _run_up(out: Path, emulator_args: list[str], duration_s: float) -> dict:
         args.append(f"--emulator-arg={a}")
     proc = subprocess.run(args, capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, f"stdout:\n{proc.stdout}\nstderr:\n{proc.stderr}"
-    from cellguard.report import iter_recording
+    from cellguard.tools.report import iter_recording
 
     streams = {}
     for stream, _, msg, _ in iter_recording(str(out / "run" / "recording.mcap")):

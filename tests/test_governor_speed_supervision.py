@@ -12,9 +12,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cellguard.config import ConfigError
-from cellguard.messages import Stamper
-from cellguard.robot_model import load_robot_model
+from cellguard.runtime.config import ConfigError
+from cellguard.runtime.messages import Stamper
+from cellguard.core.robot_model import load_robot_model
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_governor.governor import Governor, _InForceMax
 from cellguard_governor.settings import GovernorSettings

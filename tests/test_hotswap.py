@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cellguard.bus import zenoh_config
-from cellguard.config import BusSettings
-from cellguard.liveliness import LivelinessKeyError, LiveSet, declare_token, source_of, token_key
-from cellguard.messages import Stamper, set_vec3
+from cellguard.runtime.bus import zenoh_config
+from cellguard.runtime.config import BusSettings
+from cellguard.runtime.liveliness import LivelinessKeyError, LiveSet, declare_token, source_of, token_key
+from cellguard.runtime.messages import Stamper, set_vec3
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_distance.main import DistanceSettings, SeparationComputer
 from cellguard_distance.sources import HumanSources
@@ -110,8 +110,8 @@ def test_stale_unannounced_source_fades_out_when_another_covers():
 
 @pytest.fixture(scope="module")
 def computer():
-    from cellguard.robot_model import load_robot_model
-    from cellguard.workspace import Workspace
+    from cellguard.core.robot_model import load_robot_model
+    from cellguard.core.workspace import Workspace
 
     c = SeparationComputer(Workspace(load_robot_model()), DistanceSettings())
     _separation(c, pose("warm-up", 1, time.time_ns()))   # compile the kernels: later calls are fast

@@ -1,4 +1,4 @@
-"""cellguard.bus.Inbox without a Zenoh session: wake-ups, depth-1 slots, inline steps, signals."""
+"""cellguard.runtime.bus.Inbox without a Zenoh session: wake-ups, depth-1 slots, inline steps, signals."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import textwrap
 import threading
 import time
 
-from cellguard.bus import Inbox, Wake
+from cellguard.runtime.bus import Inbox, Wake
 
 
 class _Sample:
@@ -77,7 +77,7 @@ def test_a_slow_signal_handler_does_not_hang_the_wait():
     the deadline; the inbox must come back and let the service see its stop request."""
     code = textwrap.dedent("""
         import os, signal, threading, time
-        from cellguard.bus import Inbox
+        from cellguard.runtime.bus import Inbox
         stop = threading.Event()
         def handler(*_):
             time.sleep(0.05)      # longer than the wait's timeout

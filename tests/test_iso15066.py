@@ -5,7 +5,7 @@ import math
 import pytest
 from hypothesis import example, given, settings, strategies as st
 
-from cellguard.iso15066 import IsoConfigError, IsoParams, breakdown, iso13855_separation_m, iso_override, \
+from cellguard.core.iso15066 import IsoConfigError, IsoParams, breakdown, iso13855_separation_m, iso_override, \
     protective_separation_m
 
 # T_r 0.5 s, T_s 0.3 s, S_s 0.2 m at v_full 1 m/s, C 0.1, Z_d 0.05, Z_r 0.02, v_h 1.6 m/s.

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import yourdfpy
 
-from cellguard.geometry import InvalidInput, UnknownName
-from cellguard.kinematics import Chain
-from cellguard.robot_model import default_urdf_path
+from cellguard.core.geometry import InvalidInput, UnknownName
+from cellguard.core.kinematics import Chain
+from cellguard.core.robot_model import default_urdf_path
 
 REPO = Path(__file__).resolve().parent.parent
 REFERENCE = REPO.parent / "shared" / "reference" / "abb_irb120_support"

@@ -11,7 +11,7 @@ import time
 import pytest
 
 from conftest import HealthWatch, free_port, open_router, venv_bin
-from cellguard.logs import JsonFormatter, relog
+from cellguard.runtime.logs import JsonFormatter, relog
 
 # A line as Zenoh 1.10.2 writes it (colours and all), seen in a cell's start-up.
 ZENOH_LINE = ("\x1b[2m2026-12-18T11:08:41.615818Z\x1b[0m \x1b[31mERROR\x1b[0m net-3 ThreadId(08) "

@@ -15,10 +15,10 @@ import time
 
 import pytest
 
-from cellguard import wire
-from cellguard.bus import Received
-from cellguard.messages import MessageError, Stamper, seal_speed_command
-from cellguard.streams import encoding_for, key
+from cellguard.runtime import wire
+from cellguard.runtime.bus import Received
+from cellguard.runtime.messages import MessageError, Stamper, seal_speed_command
+from cellguard.runtime.streams import encoding_for, key
 from cellguard.v1 import messages_pb2 as pb
 
 TOP = wire.INT32_MAX
@@ -26,7 +26,7 @@ TOP = wire.INT32_MAX
 
 def test_joint_frame_sequence_wraps_without_a_refusal():
     """The controller's seq goes 2^31-2, 2^31-1, 0, 1: the joints service takes every frame."""
-    from cellguard.robot_model import load_robot_model
+    from cellguard.core.robot_model import load_robot_model
     from cellguard_joints.main import JointChecker
 
     chain = load_robot_model(None).chain
@@ -121,7 +121,7 @@ def test_recording_sequence_wraps_past_2_32(tmp_path):
     sequence wraps instead of failing the recorder; every message is read back."""
     from mcap.reader import make_reader
 
-    from cellguard.recording import McapBusWriter
+    from cellguard.telemetry.recording import McapBusWriter
 
     path = tmp_path / "long.mcap"
     topic = key("cell1", "irb120", "separation")

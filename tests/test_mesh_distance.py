@@ -1,4 +1,4 @@
-"""The compiled segment-to-mesh narrow phase (cellguard.mesh_distance) against independent
+"""The compiled segment-to-mesh narrow phase (cellguard.core.mesh_distance) against independent
 answers: fcl's BVH distance (mesh vs a collinear triangle on the segment), trimesh's
 closest points densely sampled along the segment, and closed-form cases."""
 
@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from cellguard import mesh_distance as md
-from cellguard.robot_model import load_robot_model
+from cellguard.core import mesh_distance as md
+from cellguard.core.robot_model import load_robot_model
 
 REFERENCE_URDF = Path(__file__).resolve().parent.parent.parent / "shared" / "reference" / "abb_irb120_support" / "irb120_3_58.urdf"
 needs_reference = pytest.mark.skipif(not REFERENCE_URDF.is_file(), reason=f"reference package not found: {REFERENCE_URDF}")
@@ -171,9 +171,9 @@ def test_pure_python_fallback_gives_the_same_answers(tmp_path):
                for a, b in (rng.uniform([0.2, -0.3, 0.3], [0.6, 0.3, 0.8], size=(2, 3)) for _ in range(6))]
     script = (
         "import json, sys\n"
-        "from cellguard.robot_model import load_robot_model\n"
-        "from cellguard.workspace import Workspace, HumanSegment\n"
-        "from cellguard import geometry\n"
+        "from cellguard.core.robot_model import load_robot_model\n"
+        "from cellguard.core.workspace import Workspace, HumanSegment\n"
+        "from cellguard.core import geometry\n"
         "ws = Workspace(load_robot_model(tool={'kind': 'mesh', 'mesh_path': sys.argv[1], 'name': 'tool'}))\n"
         "out = [ws.min_distance(x['q'], x['segments']).distance_m for x in json.loads(sys.argv[2])]\n"
         "print(json.dumps({'numba': geometry.HAVE_NUMBA, 'd': out}))\n"

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from cellguard.geometry import InvalidInput, MeshNotFound
-from cellguard.mesh_reduction import PointToMesh, reduce_mesh
-from cellguard.robot_model import load_robot_model
-from cellguard.workspace import HumanSegment, Workspace
+from cellguard.core.geometry import InvalidInput, MeshNotFound
+from cellguard.core.mesh_reduction import PointToMesh, reduce_mesh
+from cellguard.core.robot_model import load_robot_model
+from cellguard.core.workspace import HumanSegment, Workspace
 
 REPO = Path(__file__).resolve().parent.parent
 REFERENCE = REPO.parent / "shared" / "reference" / "abb_irb120_support"

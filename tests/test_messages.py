@@ -2,9 +2,9 @@
 
 import pytest
 
-from cellguard.bus import Received
-from cellguard.messages import MessageError, Stamper, check_speed_command, decode, seal_speed_command
-from cellguard.streams import PUBLISHERS, STREAM_TYPES, encoding_for, key, message_type, split_key
+from cellguard.runtime.bus import Received
+from cellguard.runtime.messages import MessageError, Stamper, check_speed_command, decode, seal_speed_command
+from cellguard.runtime.streams import PUBLISHERS, STREAM_TYPES, encoding_for, key, message_type, split_key
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_abb_gateway.main import CommandGate
 

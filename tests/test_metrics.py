@@ -5,7 +5,7 @@ import urllib.request
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
-from cellguard.metrics import CellMetrics, MetricsServer
+from cellguard.telemetry.metrics import CellMetrics, MetricsServer
 from cellguard.v1 import messages_pb2 as pb
 from conftest import free_port
 from test_report import T0, actuation
@@ -108,7 +108,7 @@ def test_served_over_http(fed):
 
 
 def test_recorder_refuses_a_bad_metrics_port():
-    from cellguard.config import ConfigError
+    from cellguard.runtime.config import ConfigError
     from cellguard_recorder.main import RecorderSettings
 
     with pytest.raises(ConfigError):

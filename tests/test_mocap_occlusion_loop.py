@@ -6,7 +6,7 @@ it is held, and past occlusion_hold_s the human input goes stale and the robot i
 import numpy as np
 import pytest
 
-from cellguard.report import compute_report
+from cellguard.tools.report import compute_report
 from natnet_server import OCCLUDE_FOR_S
 from test_end_to_end import by_stream
 from test_mocap_whole_loop import check_nearest_matches_geometry, run_cell

@@ -48,7 +48,7 @@ def run_cell(tmp_path, mocap: dict, duration_s: float, *, when_running=None):
 
 
 def _segments(pose_json):
-    from cellguard.workspace import HumanSegment
+    from cellguard.core.workspace import HumanSegment
 
     out = {}
     for s in pose_json["segments"]:
@@ -60,8 +60,8 @@ def _segments(pose_json):
 
 def check_nearest_matches_geometry(records, *, n_checks=40):
     """For valid separations: the person and segment named are the geometry's nearest."""
-    from cellguard.robot_model import load_robot_model
-    from cellguard.workspace import Workspace
+    from cellguard.core.robot_model import load_robot_model
+    from cellguard.core.workspace import Workspace
 
     ws = Workspace(load_robot_model())
     humans = {int(p["header"]["stamp_ns"]): p for p in by_stream(records, "human")}

@@ -10,7 +10,7 @@ import pytest
 import trimesh
 import yourdfpy
 
-from cellguard.robot_model import default_urdf_path, load_robot_model
+from cellguard.core.robot_model import default_urdf_path, load_robot_model
 
 REPO = Path(__file__).resolve().parent.parent
 REFERENCE = REPO.parent / "shared" / "reference" / "abb_irb120_support"

@@ -94,7 +94,7 @@ def test_pip_install_gives_console_scripts_that_work_from_anywhere(installed, tm
                           capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert (tmp_path / "sr" / "safety_report.json").exists()
-    model = subprocess.run([py, "-c", "from cellguard.robot_model import default_urdf_path, load_robot_model; "
+    model = subprocess.run([py, "-c", "from cellguard.core.robot_model import default_urdf_path, load_robot_model; "
                             "print(default_urdf_path()); print(len(load_robot_model().primitives))"],
                            capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert model.returncode == 0, model.stderr[-2000:]

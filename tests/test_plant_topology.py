@@ -16,7 +16,7 @@ import json5
 import pytest
 import yaml
 
-from cellguard.fleet import LOOP_STREAMS, zenoh_configs
+from cellguard.tools.fleet import LOOP_STREAMS, zenoh_configs
 from conftest import REPO
 from netns import Topology, cleanup_leftovers, netns_unavailable, zenohd_path, zenohd_unavailable
 
@@ -134,7 +134,7 @@ SECURE_BASE = REPO / "deploy" / "secure" / "zenohd.json5"
 
 def test_the_secure_profile_admits_the_plant_router_on_the_plant_interface_to_read_only():
     """Static: what `cellguard fleet zenoh --secure` makes of the shipped inventory."""
-    from cellguard.fleet import PLANT_ROUTER_CN
+    from cellguard.tools.fleet import PLANT_ROUTER_CN
 
     inv = yaml.safe_load((REPO / "deploy" / "fleet" / "inventory.yaml").read_text())
     base = json5.loads(SECURE_BASE.read_text())
@@ -177,7 +177,7 @@ def test_the_secure_profile_refuses_an_inventory_without_cell_interfaces(tmp_pat
     del inv["cells"][1]["cell_interfaces"]
     path = tmp_path / "inventory.yaml"
     path.write_text(yaml.safe_dump(inv))
-    proc = subprocess.run([sys.executable, "-m", "cellguard.fleet", "zenoh", str(path), "--out-dir",
+    proc = subprocess.run([sys.executable, "-m", "cellguard.tools.fleet", "zenoh", str(path), "--out-dir",
                            str(tmp_path / "out"), "--secure"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2, proc
     assert "inventory.cells[1] (cell2).cell_interfaces" in proc.stderr, proc.stderr
@@ -205,7 +205,7 @@ def test_secure_plant_link_reads_the_cell_over_tls_and_admits_no_one_else(tmp_pa
     TLS; nothing the plant publishes reaches the cell, and it cannot reset; a peer on the plant
     network without the plant router's certificate (none, another CA's with the plant's name,
     or a valid certificate of a cell service) gets nothing and delivers nothing."""
-    from cellguard.fleet import secure_configs
+    from cellguard.tools.fleet import secure_configs
 
     reason = netns_unavailable() or zenohd_unavailable() or ("" if shutil.which("openssl") else "openssl missing")
     if reason:

@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cellguard.probe import main
-from cellguard.robot_model import load_robot_model
-from cellguard.workspace import HumanSegment, Workspace
+from cellguard.tools.probe import main
+from cellguard.core.robot_model import load_robot_model
+from cellguard.core.workspace import HumanSegment, Workspace
 
 REPO = Path(__file__).resolve().parent.parent
 REFERENCE = REPO.parent / "shared" / "reference" / "abb_irb120_support"
@@ -134,7 +134,7 @@ def test_process_roundtrip():
     """Whole process: stdin lines in, one line out per line, exit 0 at EOF."""
     lines = json.dumps(GOOD) + "\n" + "garbage\n" + json.dumps(GOOD) + "\n"
     proc = subprocess.run(
-        [sys.executable, "-m", "cellguard.probe"], input=lines, capture_output=True, text=True, timeout=120
+        [sys.executable, "-m", "cellguard.tools.probe"], input=lines, capture_output=True, text=True, timeout=120
     )
     assert proc.returncode == 0, proc.stderr
     outs = [json.loads(x) for x in proc.stdout.splitlines()]

@@ -48,7 +48,7 @@ def exported_names() -> set[str]:
     from cellguard.v1 import messages_pb2 as pb
     from test_metrics import command
     from test_report import T0, actuation
-    from cellguard.metrics import CellMetrics
+    from cellguard.telemetry.metrics import CellMetrics
 
     m = CellMetrics("c", "r")
     m.on_message("actuation", actuation(T0))
@@ -172,7 +172,7 @@ def test_the_fault_panel_shows_every_governor_fault_counter_and_the_latched_faul
 def test_latched_faults_are_exported():
     from prometheus_client import generate_latest
 
-    from cellguard.metrics import CellMetrics
+    from cellguard.telemetry.metrics import CellMetrics
     from cellguard.v1 import messages_pb2 as pb
 
     m = CellMetrics("cell1", "irb120")

@@ -7,7 +7,7 @@
    case-insensitive; optional-argument names after '\\' and record fields after '.' are not
    checked). This is not the RAPID compiler: load the modules in RobotStudio to be sure
    (rapid/README.md).
-2. Every protocol constant in the RAPID code equals cellguard.wire's definition, and the
+2. Every protocol constant in the RAPID code equals cellguard.runtime.wire's definition, and the
    PackRawBytes/UnpackRawBytes calls have exactly wire's field order, offsets and types.
 3. The byte vectors (proto/wire_vectors.json) decode per the RAPID offsets to their fields.
 4. Degrees become radians in one routine only; one SocketSend per JOINT_POSITION frame.
@@ -26,7 +26,7 @@ from pathlib import Path
 
 import pytest
 
-from cellguard import wire
+from cellguard.runtime import wire
 from cellguard_emulator import EmulatorConfig
 from cellguard_emulator import rapid_task
 

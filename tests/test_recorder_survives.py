@@ -32,7 +32,7 @@ class Publisher:
     def __init__(self, session, rate_hz: float = 500.0):
         import zenoh
 
-        from cellguard.streams import encoding_for
+        from cellguard.runtime.streams import encoding_for
         from cellguard.v1 import messages_pb2 as pb
 
         self.pb = pb
@@ -45,7 +45,7 @@ class Publisher:
         self.thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self):
-        from cellguard.messages import Stamper
+        from cellguard.runtime.messages import Stamper
 
         st = Stamper("test")
         next_s = time.monotonic()
@@ -72,13 +72,13 @@ def _recorder(endpoint, out, log, *extra):
 
 
 def _seqs(path):
-    from cellguard.report import iter_recording
+    from cellguard.tools.report import iter_recording
 
     return [m.header.seq for s, _t, m, _l in iter_recording(str(path)) if s == "human"]
 
 
 def test_a_restart_starts_a_new_run_and_leaves_the_last_one_as_it_was(tmp_path):
-    from cellguard.recording_files import RECORDING_LINK, segments
+    from cellguard.telemetry.recording_files import RECORDING_LINK, segments
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = tmp_path / "rec"
@@ -131,7 +131,7 @@ def killed(tmp_path_factory):
             if rec.poll() is None:
                 rec.kill()
                 rec.wait(10)
-    from cellguard.recording_files import segments
+    from cellguard.telemetry.recording_files import segments
 
     segs = segments(str(tmp / "rec"))
     return {"tmp": tmp, "sent": list(pub.sent), "killed_at": killed_at,
@@ -179,7 +179,7 @@ def test_after_sigkill_the_workspace_rrd_loads(killed):
 def test_a_flooded_recorder_stops_within_its_bound_with_its_files_finished(tmp_path):
     """Publishers that go on sending at full speed while the recorder is asked to stop: it
     records for stop_drain_s at most, counts what it left, and finishes the file."""
-    from cellguard.recording_files import segments
+    from cellguard.telemetry.recording_files import segments
     from cellguard_recorder.main import RecorderSettings, stop_deadline_s
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -205,7 +205,7 @@ def test_a_flooded_recorder_stops_within_its_bound_with_its_files_finished(tmp_p
     print(f"stopped {took_s:.2f} s after SIGINT (bound {bound_s:.1f} s)")
     assert took_s < bound_s, text
     (mcap,) = [s.path for s in segments(str(tmp_path / "rec"))]
-    from cellguard.report import recording_summary
+    from cellguard.tools.report import recording_summary
 
     info = recording_summary(mcap)
     assert not info["unfinished"] and info["metadata"]["recorder"]      # finished: summary and counts

@@ -58,7 +58,7 @@ def embedded_decode(path):
 
 
 def test_decodes_from_embedded_schemas_with_config_metadata_and_counts(run_dir):
-    from cellguard.report import recording_summary
+    from cellguard.tools.report import recording_summary
 
     records = embedded_decode(run_dir / "recording.mcap")
     info = recording_summary(str(run_dir / "recording.mcap"))
@@ -78,7 +78,7 @@ def test_counts_in_the_file_against_counts_published(run_dir):
     """What each service counted as published, against the file. The recorder drops nothing
     (see the known-count test); a difference here is Zenoh's publisher-side congestion control
     (DROP) on a starved machine, reported, and bounded."""
-    from cellguard.report import compute_report
+    from cellguard.tools.report import compute_report
 
     r = compute_report(str(run_dir / "recording.mcap"))
     counts = {t[len(PREFIX):]: n for t, n in r["message_counts"].items()}
@@ -96,9 +96,9 @@ def test_recorder_loses_nothing_of_a_known_count(tmp_path):
     drops none); the file holds exactly that many, every sequence number once."""
     import zenoh
 
-    from cellguard.messages import Stamper
-    from cellguard.report import iter_recording
-    from cellguard.streams import encoding_for
+    from cellguard.runtime.messages import Stamper
+    from cellguard.tools.report import iter_recording
+    from cellguard.runtime.streams import encoding_for
     from cellguard.v1 import messages_pb2 as pb
 
     n = 4000
@@ -176,7 +176,7 @@ def test_the_recorder_counts_the_samples_that_never_reached_it(tmp_path):
     49 human samples missing between 100 and 150; a publisher that restarts at 1 is no gap."""
     import zenoh
 
-    from cellguard.streams import encoding_for
+    from cellguard.runtime.streams import encoding_for
     from cellguard.v1 import messages_pb2 as pb
 
     with running_recorder(tmp_path) as (session, watch):

@@ -9,7 +9,7 @@ import shutil
 
 import pytest
 
-from cellguard.recording_files import (RECORDING_LINK, create_exclusive, new_run, parse_segment, point_link, prune,
+from cellguard.telemetry.recording_files import (RECORDING_LINK, create_exclusive, new_run, parse_segment, point_link, prune,
                                        recording_paths, run_name, run_segments_since, segment_name, segments)
 from mcap_cli import mcap_doctor, mcap_recover, require_mcap_cli
 
@@ -99,7 +99,7 @@ class Clock:
 
 
 def _write(files, n, *, start=0, size=500):
-    from cellguard.messages import Stamper
+    from cellguard.runtime.messages import Stamper
     from cellguard.v1 import messages_pb2 as pb
 
     st = Stamper("test")
@@ -112,7 +112,7 @@ def _write(files, n, *, start=0, size=500):
 
 
 def _seqs(path):
-    from cellguard.report import iter_recording
+    from cellguard.tools.report import iter_recording
 
     return [m.header.seq for _s, _t, m, _l in iter_recording(path)]
 
@@ -154,7 +154,7 @@ def _killed_copy(folder):
 
 
 def test_segments_split_by_duration_and_size_each_a_whole_recording(tmp_path):
-    from cellguard.report import recording_summary
+    from cellguard.tools.report import recording_summary
 
     files = _split_run(tmp_path)
     paths = recording_paths(str(tmp_path))

@@ -6,7 +6,7 @@ import subprocess
 
 import pytest
 
-from cellguard.replay import REPLAY_STAGE, restamp
+from cellguard.tools.replay import REPLAY_STAGE, restamp
 from cellguard.v1 import messages_pb2 as pb
 from conftest import free_port, venv_bin
 
@@ -28,7 +28,7 @@ def test_restamp_keeps_the_recorded_stamp_in_the_trace():
 
 
 def test_replay_refuses_bad_arguments(tmp_path):
-    from cellguard.replay import main
+    from cellguard.tools.replay import main
 
     assert main([str(tmp_path / "missing.mcap")]) == 2
 

@@ -5,9 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from cellguard.latency import StreamingLatency, format_table, normal_model_ms, summarize_ms
-from cellguard.recording import McapBusWriter
-from cellguard.report import HOPS, TOTAL, analyse, compute_report, hops_ms, sensing_to_actuation_ms
+from cellguard.telemetry.latency import StreamingLatency, format_table, normal_model_ms, summarize_ms
+from cellguard.telemetry.recording import McapBusWriter
+from cellguard.telemetry.hops import HOPS, TOTAL, hops_ms, sensing_to_actuation_ms
+from cellguard.tools.report import analyse, compute_report
 from cellguard.v1 import messages_pb2 as pb
 
 PREFIX = "cellguard/@v1/cell1/irb120/"
@@ -156,7 +157,7 @@ def test_report_streams_with_histogram_quantiles_when_asked(recording):
 
 
 def test_report_command_writes_report_and_figures(recording, tmp_path, capsys):
-    from cellguard.cli import main
+    from cellguard.tools.cli import main
 
     path, lat = recording
     out = tmp_path / "out"
@@ -179,7 +180,7 @@ def test_series_are_bounded(recording):
 
 
 def test_report_command_refuses_a_missing_file(tmp_path):
-    from cellguard.report_cli import main
+    from cellguard.tools.report_cli import main
 
     with pytest.raises(SystemExit) as exc:
         main([str(tmp_path / "nope.mcap")])
@@ -191,7 +192,7 @@ def test_a_damaged_recording_is_read_up_to_the_damage(tmp_path, capsys, damage):
     """A recording whose index cannot be read (a summary overwritten, as seen when a file was
     read while its writer was still finishing it) or that is cut short (its writer killed) is
     read from the start: every whole message before the damage, and it is said."""
-    from cellguard.report import iter_recording
+    from cellguard.tools.report import iter_recording
 
     path = tmp_path / "recording.mcap"
     write_recording(path, [1.0] * 20000)   # several chunks
@@ -249,7 +250,7 @@ def test_latency_from_the_tracker_timestamp_starts_at_the_human_samples_sensor_s
     assert f["mean"] == pytest.approx(expected.mean(), abs=1e-6)
     assert f["max"] == pytest.approx(expected.max(), abs=1e-6)
     assert "sensor_stamp_ns" in r["latency_from_tracker_definition"]
-    from cellguard.report_cli import main
+    from cellguard.tools.report_cli import main
 
     assert main([str(path), "--out", str(tmp_path / "out"), "--no-figures"]) == 0
     assert "from the tracker's frame timestamp" in capsys.readouterr().out

@@ -5,8 +5,8 @@ import math
 
 import pytest
 
-from cellguard.cli import main as cli_main
-from cellguard.safety_report import compute, write_report
+from cellguard.tools.cli import main as cli_main
+from cellguard.tools.safety_report import compute, write_report
 from cellguard_governor.settings import GovernorSettings
 
 

@@ -1,8 +1,8 @@
 """The offline oracle: the most program progress a law knowing the person's future could keep."""
 
-from cellguard.scenarios.motion import ArmScript, DEFAULT_ARM
-from cellguard.scenarios.oracle import OracleLimits, oracle
-from cellguard.scenarios.plan import Program, plan_approach
+from cellguard_mocap.motion import ArmScript, DEFAULT_ARM
+from cellguard.tools.scenarios.oracle import OracleLimits, oracle
+from cellguard.tools.scenarios.plan import Program, plan_approach
 
 
 def _approach(hand_speed_mps=1.6):

@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cellguard.scenarios.motion import ArmScript, ScriptError
-from cellguard.scenarios.plan import PARTS, Program, distances, meeting_phase, plan_approach
-from cellguard.scenarios.runner import ProgramClock, law_available, prepare
-from cellguard.scenarios.suite import CI_SUITE, DEFAULT_SUITE, SuiteError, load_suite
-from cellguard.scenarios.motion import DEFAULT_ARM
+from cellguard_mocap.motion import ArmScript, ScriptError
+from cellguard.tools.scenarios.plan import PARTS, Program, distances, meeting_phase, plan_approach
+from cellguard.tools.scenarios.runner import ProgramClock, law_available, prepare
+from cellguard.tools.scenarios.suite import CI_SUITE, DEFAULT_SUITE, SuiteError, load_suite
+from cellguard_mocap.motion import DEFAULT_ARM
 from conftest import venv_bin
 from cellguard_governor.settings import GovernorSettings
 
@@ -204,7 +204,7 @@ def test_approach_end_point_is_in_the_path_of_a_moving_part(part):
 def test_closing_approach_moves_against_the_part():
     program = Program(0.5)
     plan = plan_approach(part="tool", direction="closing", hand_speed_mps=1.0, program=program, arm=DEFAULT_ARM)
-    from cellguard.scenarios.plan import part_reference
+    from cellguard.tools.scenarios.plan import part_reference
 
     tau = plan.info["meet_tau_s"]
     v = part_reference("tool", program.trajectory.position_rad(tau + 1e-3)) - \
@@ -243,8 +243,8 @@ def _synthetic_run(tmp_path, script: ArmScript, *, t_slow_s: float, stop_s: floa
     ``eased_delay_s``: instead of a stop frame at t_slow_s, the override written ramps from 100
     to 0 % in run mode over stop_s from t_slow_s, the robot follows it that much later, and the
     stop frame comes once it is at rest."""
-    from cellguard.recording import McapBusWriter
-    from cellguard.streams import key
+    from cellguard.telemetry.recording import McapBusWriter
+    from cellguard.runtime.streams import key
     from cellguard.v1 import messages_pb2 as pb
 
     program = Program(0.5)
@@ -289,7 +289,7 @@ def test_frames_held_back_on_the_way_are_not_read_as_a_jolt():
     """A tool gliding at 1.1 m/s, sampled every 8 ms; a 24 ms pause of the receiver bunches
     three frames with the fourth. Placed at their receive times they would read as a violent
     deceleration; left out, the derivatives see the steady glide they are."""
-    from cellguard.scenarios.truth import _derivatives, received_on_time
+    from cellguard.tools.scenarios.truth import _derivatives, received_on_time
 
     t_sample = np.arange(0.0, 1.0, 0.008)
     tool = np.stack([1.1 * t_sample, np.zeros_like(t_sample), np.zeros_like(t_sample)], axis=1)
@@ -308,7 +308,7 @@ def test_frames_held_back_on_the_way_are_not_read_as_a_jolt():
 
 def test_a_pause_of_the_sender_keeps_every_frame():
     """A gap before a frame (the controller sent it late) is not a bunch: nothing is left out."""
-    from cellguard.scenarios.truth import received_on_time
+    from cellguard.tools.scenarios.truth import received_on_time
 
     t = np.arange(0.0, 1.0, 0.008)
     t[50:] += 0.024
@@ -316,7 +316,7 @@ def test_a_pause_of_the_sender_keeps_every_frame():
 
 
 def test_truth_measures_stop_resume_and_cycle_time(tmp_path):
-    from cellguard.scenarios.truth import evaluate_run
+    from cellguard.tools.scenarios.truth import evaluate_run
 
     far = ArmScript.from_dict({"start_m": [2.0, 0.0, 0.4], "reach_dir": [-1, 0, 0],
                                "moves": [{"label": "approach", "to_m": [1.8, 0, 0.4]}, {"label": "hold", "hold_s": 1.0},
@@ -346,7 +346,7 @@ def test_truth_measures_a_stop_the_override_prepared_from_when_it_acts(tmp_path)
     """The override ramps down in run mode, the robot follows 0.4 s later (the reaction delay
     of run.json), the stop frame finds it at rest: the stop is measured from when it acts, not
     from the slow-down (the program running on at full speed before it is not the stop)."""
-    from cellguard.scenarios.truth import evaluate_run
+    from cellguard.tools.scenarios.truth import evaluate_run
 
     far = ArmScript.from_dict({"start_m": [2.0, 0.0, 0.4], "reach_dir": [-1, 0, 0],
                                "moves": [{"label": "approach", "to_m": [1.8, 0, 0.4]}, {"label": "hold", "hold_s": 2.0},
@@ -365,7 +365,7 @@ def test_truth_measures_a_stop_the_override_prepared_from_when_it_acts(tmp_path)
 
 
 def test_truth_sees_contact_when_the_robot_runs_into_the_hand(tmp_path):
-    from cellguard.scenarios.truth import evaluate_run
+    from cellguard.tools.scenarios.truth import evaluate_run
 
     program = Program(0.5)
     plan = plan_approach(part="tool", direction="head_on", hand_speed_mps=1.6, program=program, arm=DEFAULT_ARM,
@@ -418,8 +418,8 @@ def test_ci_suite_through_the_whole_loop(tmp_path):
 # ------------------------------------------------------------------ report
 
 def test_missing_law_is_recorded_not_available_and_shown_so(tmp_path):
-    from cellguard.scenarios.report import write_report
-    from cellguard.scenarios.runner import run_scenario
+    from cellguard.tools.scenarios.report import write_report
+    from cellguard.tools.scenarios.runner import run_scenario
 
     p = tmp_path / "s.yaml"
     p.write_text("laws:\n  future: {law: lasota, no_such_setting: 1}\n"
@@ -433,7 +433,7 @@ def test_missing_law_is_recorded_not_available_and_shown_so(tmp_path):
 
 
 def test_findings_name_the_paper_law_contacts_and_check_the_targets():
-    from cellguard.scenarios.report import findings, markdown
+    from cellguard.tools.scenarios.report import findings, markdown
 
     def entry(v, contacts):
         return {"info": {"hand_speed_mps": v, "reaction_delay_ms": 400.0, "target": "tool", "direction": "head_on"},
@@ -471,7 +471,7 @@ def test_findings_name_the_paper_law_contacts_and_check_the_targets():
 
 
 def test_cli_lists_a_subset_and_refuses_unknown_ones(capsys):
-    from cellguard.cli import main
+    from cellguard.tools.cli import main
 
     assert main(["scenarios", "list", "--subset", "ci"]) == 0
     out = capsys.readouterr().out
@@ -482,7 +482,7 @@ def test_cli_lists_a_subset_and_refuses_unknown_ones(capsys):
 
 
 def test_truth_counts_a_hand_running_into_the_robot_at_rest_apart(tmp_path):
-    from cellguard.scenarios.truth import evaluate_run
+    from cellguard.tools.scenarios.truth import evaluate_run
 
     program = Program(0.5)
     plan = plan_approach(part="tool", direction="head_on", hand_speed_mps=1.0, program=program, arm=DEFAULT_ARM,
@@ -504,7 +504,7 @@ def test_the_runner_waits_for_the_cells_services_before_reading_the_recording(tm
     import subprocess
     import time
 
-    from cellguard.scenarios.runner import _alive, _wait_for_services
+    from cellguard.tools.scenarios.runner import _alive, _wait_for_services
 
     quick = subprocess.Popen(["sh", "-c", "sleep 0.3"])
     stuck = subprocess.Popen(["sleep", "30"])

@@ -61,7 +61,7 @@ def secure_router_config(certs: Path, out: Path) -> Path:
 # ---------------------------------------------------------------- static: the ACL and the graph
 
 def test_acl_lets_each_stream_be_published_by_its_publisher_only():
-    from cellguard.streams import PUBLISHERS
+    from cellguard.runtime.streams import PUBLISHERS
 
     acl = json5.loads(SECURE_ROUTER.read_text())["access_control"]
     assert acl["enabled"] and acl["default_permission"] == "deny"

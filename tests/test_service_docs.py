@@ -1,5 +1,5 @@
 """Each service's README (services/<package>/README.md) is its code rendered
-(cellguard.service_docs): the five sections from the main module's docstring, the settings
+(cellguard.tools.service_docs): the five sections from the main module's docstring, the settings
 table from the settings dataclass. A changed docstring or setting without a new rendering fails
 here; so does a setting without help text or a section the docstring lacks."""
 
@@ -7,15 +7,15 @@ import dataclasses
 
 import pytest
 
-from cellguard.service_docs import SECTIONS, SERVICES, _load, readme_path, render, settings_rows
+from cellguard.tools.service_docs import SECTIONS, SERVICES, _load, readme_path, render, settings_rows
 
 
 @pytest.mark.parametrize("service", sorted(SERVICES))
 def test_the_readme_is_the_services_code_rendered(service):
     path = readme_path(service)
-    assert path.exists(), f"{path} missing: python -m cellguard.service_docs --write"
+    assert path.exists(), f"{path} missing: python -m cellguard.tools.service_docs --write"
     assert path.read_text(encoding="utf-8") == render(service), \
-        f"{path} is out of date: python -m cellguard.service_docs --write"
+        f"{path} is out of date: python -m cellguard.tools.service_docs --write"
 
 
 @pytest.mark.parametrize("service", sorted(SERVICES))

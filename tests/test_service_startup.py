@@ -13,8 +13,8 @@ import time
 HEADER = textwrap.dedent("""
     import time
     from dataclasses import dataclass
-    import cellguard.service as service
-    from cellguard.config import BusSettings
+    import cellguard.runtime.service as service
+    from cellguard.runtime.config import BusSettings
 
     @dataclass
     class Settings:

@@ -40,8 +40,8 @@ PAYLOAD_BYTES = 4000          # 4 MB/s at 1 kHz: the frozen subscriber's buffers
 FROZEN = """
 import sys, time
 sys.path.insert(0, {services!r})
-from cellguard.bus import open_session
-from cellguard.config import BusSettings
+from cellguard.runtime.bus import open_session
+from cellguard.runtime.config import BusSettings
 s = open_session(BusSettings(mode="client", connect=({endpoint!r},)))
 sub = s.declare_subscriber({key!r}, lambda sample: None)
 print("READY", flush=True)
@@ -81,8 +81,8 @@ def router(tmp_path):
 
 @pytest.mark.slow
 def test_a_frozen_subscriber_does_not_stop_the_others(router):
-    from cellguard.bus import open_session
-    from cellguard.config import BusSettings
+    from cellguard.runtime.bus import open_session
+    from cellguard.runtime.config import BusSettings
 
     endpoint = router
     frozen = subprocess.Popen([sys.executable, "-c", FROZEN.format(services=str(REPO / "services"),
@@ -103,7 +103,7 @@ def test_a_frozen_subscriber_does_not_stop_the_others(router):
         sub = sub_session.declare_subscriber(KEY, on_sample)
         import zenoh
 
-        # As cellguard.bus.Publisher declares them.
+        # As cellguard.runtime.bus.Publisher declares them.
         pub = pub_session.declare_publisher(KEY, congestion_control=zenoh.CongestionControl.DROP,
                                             priority=zenoh.Priority.REAL_TIME, express=True)
         payload = os.urandom(PAYLOAD_BYTES)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from cellguard.speed_law import LasotaParams, LawConfigError, lasota_alpha, lasota_override_percent
+from cellguard.core.speed_law import LasotaParams, LawConfigError, lasota_alpha, lasota_override_percent
 
 D_STOP, D_SLOW = 0.06, 0.15
 

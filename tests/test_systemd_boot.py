@@ -176,9 +176,9 @@ class ActuationWatch:
 
     CODE = (
         "import sys, time, zenoh\n"
-        "from cellguard.bus import open_session\n"
-        "from cellguard.config import BusSettings\n"
-        "from cellguard.messages import decode\n"
+        "from cellguard.runtime.bus import open_session\n"
+        "from cellguard.runtime.config import BusSettings\n"
+        "from cellguard.runtime.messages import decode\n"
         f"s = open_session(BusSettings(mode='client', connect=('{ROUTER}',)))\n"
         "def cb(sample):\n"
         "    m = decode('actuation', sample.payload.to_bytes(), source='actuation')\n"

@@ -1,4 +1,4 @@
-"""Codec and parser tests for cellguard.wire (pure logic, no sockets)."""
+"""Codec and parser tests for cellguard.runtime.wire (pure logic, no sockets)."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from cellguard import wire
-from cellguard.wire import (
+from cellguard.runtime import wire
+from cellguard.runtime.wire import (
     ErrorKind,
     FrameParser,
     JointPositionFrame,

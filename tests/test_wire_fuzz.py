@@ -6,8 +6,8 @@ import struct
 
 from hypothesis import HealthCheck, assume, given, settings, strategies as st
 
-from cellguard import wire
-from cellguard.wire import ErrorKind, FrameParser, JointPositionFrame, SpeedFrame, encode
+from cellguard.runtime import wire
+from cellguard.runtime.wire import ErrorKind, FrameParser, JointPositionFrame, SpeedFrame, encode
 
 SETTINGS = settings(max_examples=400, derandomize=True, deadline=None,
                     suppress_health_check=[HealthCheck.too_slow])

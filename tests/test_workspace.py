@@ -12,9 +12,9 @@ import yourdfpy
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cellguard.geometry import InvalidInput, segment_segment_closest
-from cellguard.robot_model import Primitive, load_robot_model
-from cellguard.workspace import FCL_TOLERANCE_M, DistanceResult, HumanSegment, Workspace
+from cellguard.core.geometry import InvalidInput, segment_segment_closest
+from cellguard.core.robot_model import Primitive, load_robot_model
+from cellguard.core.workspace import FCL_TOLERANCE_M, DistanceResult, HumanSegment, Workspace
 
 REPO = Path(__file__).resolve().parent.parent
 REFERENCE = REPO.parent / "shared" / "reference" / "abb_irb120_support"
@@ -323,7 +323,7 @@ def test_primitives_for_tool_and_boxes():
 
 def test_compiled_and_numpy_kernels_agree(ws):
     """The numba kernels (if present) and the numpy fallbacks give the same numbers."""
-    from cellguard import geometry
+    from cellguard.core import geometry
 
     chain = ws.model.chain
     rng = np.random.default_rng(17)

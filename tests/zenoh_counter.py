@@ -5,7 +5,7 @@ queries; prints one JSON line of counts at the end. Run inside a network namespa
         --pub cellguard/@v1/cell1/irb120/separation=200 --sub cellguard/@v1/cell1/irb120/separation \\
         --queryable cellguard/@v1/cell1/irb120/governor/reset --query cellguard/@v1/cell1/irb120/governor/reset
 
-Sessions are cellguard's own (cellguard.bus.open_session: the routers' transport); payloads are
+Sessions are cellguard's own (cellguard.runtime.bus.open_session: the routers' transport); payloads are
 opaque bytes (the routers' downsampling and access control look at keys, not payloads).
 """
 
@@ -20,8 +20,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "services"))
 
-from cellguard.bus import open_session  # noqa: E402
-from cellguard.config import BusSettings  # noqa: E402
+from cellguard.runtime.bus import open_session  # noqa: E402
+from cellguard.runtime.config import BusSettings  # noqa: E402
 
 
 def main(argv=None) -> int:

@@ -83,10 +83,10 @@ for name in "${names[@]}"; do
 // ZENOH_CONFIG=$abs/$name.zenoh.json5 cellguard-... -e tls/<router>:7447
 {
   transport: {
-    unicast: { lowlatency: false, qos: { enabled: true } },   // as cellguard.bus.TRANSPORT_DEFAULTS
+    unicast: { lowlatency: false, qos: { enabled: true } },   // as cellguard.runtime.bus.TRANSPORT_DEFAULTS
     link: {
       protocols: ["tls"],
-      tx: { queue: { size: { real_time: 16 } } },   // as cellguard.bus.TRANSPORT_DEFAULTS
+      tx: { queue: { size: { real_time: 16 } } },   // as cellguard.runtime.bus.TRANSPORT_DEFAULTS
       tls: {
         root_ca_certificate: "$abs/ca.pem",
         connect_certificate: "$abs/$name.pem",

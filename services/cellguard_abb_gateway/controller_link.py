@@ -12,7 +12,7 @@ import time
 from collections import Counter
 from urllib.parse import urlparse
 
-from cellguard import wire
+from cellguard.runtime import wire
 
 
 class ControllerAddressError(ValueError):

@@ -2,8 +2,8 @@
 
 Feedback only: nothing is ever sent back (no ``EgmSensor``), so EGM cannot move the robot.
 A datagram is used when it comes from the controller's address, decodes as joint feedback
-(:func:`cellguard.egm_feedback.decode_egm_robot`) and is newer than the last one taken
-(:class:`cellguard.egm_feedback.EgmSequence`); otherwise it is counted and dropped (the joints
+(:func:`cellguard.runtime.egm_feedback.decode_egm_robot`) and is newer than the last one taken
+(:class:`cellguard.runtime.egm_feedback.EgmSequence`); otherwise it is counted and dropped (the joints
 then go stale at their age limit and the robot stops).
 """
 
@@ -15,7 +15,7 @@ import threading
 import time
 from urllib.parse import urlparse
 
-from cellguard.egm_feedback import EgmError, EgmSequence, decode_egm_robot
+from cellguard.runtime.egm_feedback import EgmError, EgmSequence, decode_egm_robot
 
 _RECV_BYTES = 2048
 

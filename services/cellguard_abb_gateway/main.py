@@ -29,13 +29,13 @@ import threading
 import time
 from dataclasses import dataclass
 
-from cellguard import joint_sources, wire
-from cellguard.bus import Received, Wake
-from cellguard.config import ConfigError, parse_service_args
-from cellguard.messages import MessageError, Stamper, add_trace, check_speed_command, decode_received, now_ns
-from cellguard.service import EXPIRY_SLACK_S, ServiceRuntime
+from cellguard.runtime import joint_sources, wire
+from cellguard.runtime.bus import Received, Wake
+from cellguard.runtime.config import ConfigError, parse_service_args
+from cellguard.runtime.messages import MessageError, Stamper, add_trace, check_speed_command, decode_received, now_ns
+from cellguard.runtime.service import EXPIRY_SLACK_S, ServiceRuntime
 from cellguard.v1 import messages_pb2 as pb
-from cellguard.egm_feedback import DEFAULT_EGM_PORT
+from cellguard.runtime.egm_feedback import DEFAULT_EGM_PORT
 from cellguard_abb_gateway.controller_link import ControllerAddressError, ControllerLink, parse_controller_url
 from cellguard_abb_gateway.egm_link import EgmAddressError, EgmReceiver, parse_udp_url
 

@@ -22,10 +22,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cellguard.config import ConfigError, parse_service_args
-from cellguard.liveliness import LiveSet
-from cellguard.messages import MessageError, Stamper, add_trace, decode_received, now_ns, set_vec3, vec3
-from cellguard.service import InputExpiry, ServiceRuntime
+from cellguard.runtime.config import ConfigError, parse_service_args
+from cellguard.runtime.liveliness import LiveSet
+from cellguard.runtime.messages import MessageError, Stamper, add_trace, decode_received, now_ns, set_vec3, vec3
+from cellguard.runtime.service import InputExpiry, ServiceRuntime
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_distance.sources import HumanSourceTracker
 
@@ -47,7 +47,7 @@ class DistanceSettings:
 
 def human_segments(pose: pb.HumanPose):
     """The pose's segments for the workspace, named ``<person>/<segment>`` (see ``split_segment_name``)."""
-    from cellguard.workspace import HumanSegment
+    from cellguard.core.workspace import HumanSegment
 
     shapes = {pb.Segment.CAPSULE: "capsule", pb.Segment.CYLINDER: "cylinder"}
     person = pose.person_id
@@ -113,7 +113,7 @@ class SeparationComputer:
         return ""
 
     def compute(self, trigger: int, receive_ns: int) -> pb.Separation:
-        from cellguard.workspace import InvalidInput
+        from cellguard.core.workspace import InvalidInput
 
         now = now_ns()
         msg = pb.Separation(trigger=trigger)
@@ -149,10 +149,10 @@ class SeparationComputer:
 
 
 def run(bus, settings: DistanceSettings) -> None:
-    from cellguard.robot_model import load_robot_model
-    from cellguard.workspace import Workspace
+    from cellguard.core.robot_model import load_robot_model
+    from cellguard.core.workspace import Workspace
 
-    from cellguard.warmup import warm_up_workspace
+    from cellguard.core.warmup import warm_up_workspace
 
     workspace = Workspace(load_robot_model(settings.urdf or None))
     warm_up_workspace(workspace)   # compile before serving (and before SIGINT must be answered)

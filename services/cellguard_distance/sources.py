@@ -1,7 +1,7 @@
 """Live human sources and their conservative fusion (hot-swappable motion capture).
 
 Behaviour: every mocap service announces itself with a liveliness token
-(``alive/mocap/<source_id>``, see :mod:`cellguard.liveliness`) and stamps its poses with the
+(``alive/mocap/<source_id>``, see :mod:`cellguard.runtime.liveliness`) and stamps its poses with the
 same ``source_id``. The tracker keeps the newest pose of each source and hands the distance
 computation one pose that is the *union* of the segments of every source in use, stamped with
 the *oldest* of their stamps. The minimum distance to a union of capsules is the minimum over
@@ -121,7 +121,7 @@ class HumanSourceTracker:
     """HumanSources fed from a LiveSet, with the service's logging and counters.
 
     ``rt`` is the ServiceRuntime (``log``, ``count``, ``counters``); ``live`` a
-    :class:`cellguard.liveliness.LiveSet` of role ``mocap``.
+    :class:`cellguard.runtime.liveliness.LiveSet` of role ``mocap``.
     """
 
     def __init__(self, live, rt, *, age_limit_s: float):

@@ -1,7 +1,7 @@
 """IRB-120 controller emulator: plays the RAPID background task's side of the wire protocol.
 
 Behaviour, inputs, outputs, configuration and failure behaviour are documented in
-:mod:`cellguard_emulator.server`; the wire format is :mod:`cellguard.wire` / proto/WIRE.md.
+:mod:`cellguard_emulator.server`; the wire format is :mod:`cellguard.runtime.wire` / proto/WIRE.md.
 
 In-process use::
 

@@ -42,7 +42,7 @@ import numpy as np
 
 from cellguard_emulator.listener import listen_tcp
 
-from cellguard import wire
+from cellguard.runtime import wire
 from cellguard_emulator.dynamics import DynamicsConfig, RobotDynamics
 from cellguard_emulator.trajectory import PickPlaceTrajectory
 

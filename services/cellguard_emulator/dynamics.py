@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cellguard import wire
+from cellguard.runtime import wire
 from cellguard_emulator.braking import BrakeProfile, HaltKind, StoppingData, default_stopping_data
 from cellguard_emulator.trajectory import PickPlaceTrajectory
 

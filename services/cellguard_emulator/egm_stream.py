@@ -1,7 +1,7 @@
 """EGM position streaming, emulated: what a controller running rapid/CgEgmStream.mod sends.
 
 Every ``sample_period_s`` (EGM ``\\SampleRate``: a multiple of 4 ms, 4 ms = 250 Hz) one UDP
-datagram with an ``EgmRobot`` message (:func:`cellguard.egm_feedback.encode_egm_robot`) goes to
+datagram with an ``EgmRobot`` message (:func:`cellguard.runtime.egm_feedback.encode_egm_robot`) goes to
 the PC's address (the UDPUC device's remote address and port): ``header.seqno`` +1 per
 datagram, ``header.tm`` ms since the stream started, measured joints (degrees) sampled at the
 send instant, the sample's clock, motors on, RAPID running. Nothing is read back (position
@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable
 from urllib.parse import urlparse
 
-from cellguard.egm_feedback import MIN_SAMPLE_PERIOD_S, encode_egm_robot
+from cellguard.runtime.egm_feedback import MIN_SAMPLE_PERIOD_S, encode_egm_robot
 
 log = logging.getLogger("cellguard_emulator.egm")
 

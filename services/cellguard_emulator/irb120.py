@@ -1,7 +1,7 @@
 """ABB IRB-120 joint limits and speeds as the emulator uses them (radians, rad/s).
 
 The numbers are not repeated here: they are read from the project's robot model
-(models/irb120/irb120.urdf, via :class:`cellguard.kinematics.Chain`), the one place for them.
+(models/irb120/irb120.urdf, via :class:`cellguard.core.kinematics.Chain`), the one place for them.
 """
 
 from __future__ import annotations
@@ -38,8 +38,8 @@ class JointLimits:
 
 def load_limits(urdf_path=None) -> JointLimits:
     """Joint limits of the robot model (default: the project's IRB-120 URDF)."""
-    from cellguard.kinematics import Chain
-    from cellguard.robot_model import default_urdf_path
+    from cellguard.core.kinematics import Chain
+    from cellguard.core.robot_model import default_urdf_path
 
     chain = Chain.from_urdf(urdf_path or default_urdf_path())
     return JointLimits(

@@ -22,8 +22,8 @@ import threading
 import time
 from dataclasses import dataclass
 
-from cellguard import wire
-from cellguard.logs import setup_logging
+from cellguard.runtime import wire
+from cellguard.runtime.logs import setup_logging
 from cellguard_emulator import abb_driver_state_server
 from cellguard_emulator.abb_driver_state_server import StateServerConfig
 from cellguard_emulator.braking import HaltKind, load_stopping_data

@@ -30,7 +30,7 @@ from enum import StrEnum
 
 import numpy as np
 
-from cellguard import wire
+from cellguard.runtime import wire
 
 POLL_S = 0.002
 """CG_POLL_S: the speed server's loop period (WaitTime), seconds."""

@@ -24,7 +24,7 @@ State machine (published in :meth:`Emulator.snapshot`, every transition logged w
     desynchronised (``stream_broken``: the connection is closed, as the contract requires).
 
 Inputs
-    Speed frames (msg_type 1310), ``cellguard.wire``; checked for length, type, comm_type,
+    Speed frames (msg_type 1310), ``cellguard.runtime.wire``; checked for length, type, comm_type,
     reply_code, values and a newer sequence (per connection, modulo 2^31).
 
 Outputs
@@ -77,7 +77,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from enum import StrEnum
 
-from cellguard import wire
+from cellguard.runtime import wire
 from cellguard_emulator.braking import HaltKind, StoppingData
 from cellguard_emulator.dynamics import DynamicsConfig, RobotDynamics
 from cellguard_emulator.faults import FaultKind, FaultSpec

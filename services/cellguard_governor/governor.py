@@ -52,10 +52,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cellguard.geometry import InvalidInput, UnknownName
-from cellguard.iso15066 import ISO13855_K_REACH_MPS, ISO13855_K_WALK_MPS, ISO13855_SWITCH_M, iso_override
-from cellguard.lookahead import (HumanMotion, RobotMotion, bound_min_separation_m, geometric_min_separation_m)
-from cellguard.speed_law import lasota_override_percent
+from cellguard.core.geometry import InvalidInput, UnknownName
+from cellguard.core.iso15066 import ISO13855_K_REACH_MPS, ISO13855_K_WALK_MPS, ISO13855_SWITCH_M, iso_override
+from cellguard.core.lookahead import (HumanMotion, RobotMotion, bound_min_separation_m, geometric_min_separation_m)
+from cellguard.core.speed_law import lasota_override_percent
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_governor.settings import GovernorSettings
 

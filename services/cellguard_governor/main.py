@@ -30,10 +30,10 @@ import queue
 import sys
 import threading
 
-from cellguard.config import parse_service_args
-from cellguard.messages import MessageError, Stamper, add_trace, decode_received, now_ns, seal_speed_command
-from cellguard.service import InputExpiry, ServiceRuntime
-from cellguard.streams import encoding_for
+from cellguard.runtime.config import parse_service_args
+from cellguard.runtime.messages import MessageError, Stamper, add_trace, decode_received, now_ns, seal_speed_command
+from cellguard.runtime.service import InputExpiry, ServiceRuntime
+from cellguard.runtime.streams import encoding_for
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_governor.governor import Governor, ResetOutcome
 from cellguard_governor.settings import GovernorSettings
@@ -45,11 +45,11 @@ def build_governor(settings: GovernorSettings) -> Governor:
     """A Governor with the robot model and workspace its settings need."""
     model = workspace = None
     if settings.needs_model:
-        from cellguard.robot_model import load_robot_model
+        from cellguard.core.robot_model import load_robot_model
 
         model = load_robot_model(settings.urdf or None)
         if settings.lookahead and settings.lookahead_method == "geometric":
-            from cellguard.workspace import Workspace
+            from cellguard.core.workspace import Workspace
 
             workspace = Workspace(model)
     return Governor(settings, model=model, workspace=workspace)

@@ -5,10 +5,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from cellguard.config import ConfigError
-from cellguard.iso15066 import IsoConfigError, IsoParams
-from cellguard.lookahead import HUMAN_PREDICTIONS, LOOKAHEAD_METHODS
-from cellguard.speed_law import LasotaParams, LawConfigError
+from cellguard.runtime.config import ConfigError
+from cellguard.core.iso15066 import IsoConfigError, IsoParams
+from cellguard.core.lookahead import HUMAN_PREDICTIONS, LOOKAHEAD_METHODS
+from cellguard.core.speed_law import LasotaParams, LawConfigError
 
 LAWS = ("lasota", "iso15066")
 PROTECTIVE_ACTIONS = ("override", "stop")

@@ -20,10 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cellguard import wire
-from cellguard.config import ConfigError, parse_service_args
-from cellguard.messages import MessageError, Stamper, add_trace, decode_received, now_ns
-from cellguard.service import ServiceRuntime
+from cellguard.runtime import wire
+from cellguard.runtime.config import ConfigError, parse_service_args
+from cellguard.runtime.messages import MessageError, Stamper, add_trace, decode_received, now_ns
+from cellguard.runtime.service import ServiceRuntime
 from cellguard.v1 import messages_pb2 as pb
 
 
@@ -85,7 +85,7 @@ class JointChecker:
 
 
 def run(bus, settings: JointsSettings) -> None:
-    from cellguard.robot_model import load_robot_model
+    from cellguard.core.robot_model import load_robot_model
 
     chain = load_robot_model(settings.urdf or None).chain
     checker = JointChecker(chain.lower_rad, chain.upper_rad, settings.limit_tolerance_rad,

@@ -20,12 +20,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cellguard.config import ConfigError, parse_service_args
-from cellguard.liveliness import LivelinessKeyError, declare_token
-from cellguard.messages import Stamper, add_trace, now_ns, set_vec3
-from cellguard.service import ServiceRuntime
+from cellguard.runtime.config import ConfigError, parse_service_args
+from cellguard.runtime.liveliness import LivelinessKeyError, declare_token
+from cellguard.runtime.messages import Stamper, add_trace, now_ns
+from cellguard.runtime.service import ServiceRuntime
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_mocap.arm_sources import SimulatedReach, SourceError, read_arm_csv
+from cellguard_mocap.pose import build_pose
+from cellguard_mocap.scripted import run_scripted
+from cellguard_mocap.tracker_backends import exit_if_reader_stuck
+from cellguard_mocap.tracker_source import run_tracker
 
 IDENTITY_4X4 = tuple(float(v) for v in np.eye(4).ravel())
 ARM_SOURCES = ("sim", "replay", "scripted")
@@ -51,7 +55,7 @@ class MocapSettings:
     tracker_options: dict = field(default_factory=dict, metadata={
         "help": "extra libmotioncapture options, e.g. {rigid_bodies: 'rb(x,y,z,qw,qx,qy,qz);...', frequency: '360'} for mock"})
     body_map: dict = field(default_factory=dict, metadata={
-        "help": "{person_id: {body point: rigid body | {rigid_body, offset_m} | {marker: set/name}}} (cellguard.body)"})
+        "help": "{person_id: {body point: rigid body | {rigid_body, offset_m} | {marker: set/name}}} (cellguard.core.body)"})
     radii_m: dict = field(default_factory=dict, metadata={"help": "segment radii (segment or kind: m), e.g. from calibrate-body"})
     occlusion_hold_s: float = field(default=0.1, metadata={"help": "longest hold of a lost body point, s"})
     hold_speed_mps: float = field(default=2.0, metadata={"help": "radius growth of a held point's segments (ISO 13855), m/s"})
@@ -98,32 +102,10 @@ class MocapSettings:
                 raise ConfigError(f"{name} {getattr(self, name)}: must be > 0")
 
 
-def segments_in_base(markers, base_from_mocap: np.ndarray, settings: MocapSettings):
-    """(name, a, b, radius_m) of the forearm and hand; points in the base frame."""
-    pts = np.stack([markers.elbow, markers.wrist, markers.hand_tip])
-    pts = pts @ base_from_mocap[:3, :3].T + base_from_mocap[:3, 3]
-    return [("forearm", pts[0], pts[1], settings.forearm_radius_m),
-            ("hand", pts[1], pts[2], settings.hand_radius_m)]
-
-
-def build_pose(markers, base_from_mocap, settings, stamper: Stamper, stamp_ns: int) -> pb.HumanPose:
-    msg = pb.HumanPose(person_id=settings.person_id)
-    for name, a, b, radius in segments_in_base(markers, base_from_mocap, settings):
-        seg = msg.segments.add(name=name, radius_m=radius, shape=pb.Segment.CAPSULE)
-        set_vec3(seg.a, a)
-        set_vec3(seg.b, b)
-    stamper.stamp(msg, stamp_ns)
-    return msg
-
-
 def run(bus, settings: MocapSettings) -> None:
     if settings.source in TRACKER_SOURCES:      # cellguard_mocap.tracker_source (needs the tracker libraries)
-        from cellguard_mocap.tracker_source import run_tracker
-
         return run_tracker(bus, settings)
     if settings.source == "scripted":           # cellguard_mocap.scripted (scenario runs)
-        from cellguard_mocap.scripted import run_scripted
-
         return run_scripted(bus, settings)
     base_from_mocap = np.array(settings.base_from_mocap).reshape(4, 4)
     source_id = settings.source_id or f"mocap/{settings.source}"
@@ -184,8 +166,6 @@ def main(argv=None) -> int:
         print(f"cellguard-mocap: {exc}", file=sys.stderr)
         code = 2
     if settings.source in TRACKER_SOURCES:
-        from cellguard_mocap.tracker_backends import exit_if_reader_stuck
-
         exit_if_reader_stuck(code)
     return code
 

@@ -1,6 +1,6 @@
 """Source ``scripted``: a person following a motion script, synchronised with the robot.
 
-Behaviour: reads a motion script (JSON, ``cellguard.scenarios.motion``; base frame). Until
+Behaviour: reads a motion script (JSON, ``cellguard_mocap.motion``; base frame). Until
 the script's ``start_file`` exists it publishes the script's start pose; the file holds the
 CLOCK_REALTIME (ns) of script time 0, chosen by the scenario runner so the person meets the
 robot where the scenario wants. Every sample is the script evaluated at its own stamp (so a
@@ -22,11 +22,12 @@ import time
 
 import numpy as np
 
-from cellguard.liveliness import declare_token
-from cellguard.messages import Stamper, add_trace, now_ns
-from cellguard.scenarios.motion import ArmScript, ScriptError
-from cellguard.service import ServiceRuntime
+from cellguard.runtime.liveliness import declare_token
+from cellguard.runtime.messages import Stamper, add_trace, now_ns
+from cellguard.runtime.service import ServiceRuntime
 from cellguard_mocap.arm_sources import SourceError
+from cellguard_mocap.motion import ArmScript, ScriptError
+from cellguard_mocap.pose import build_pose
 
 START_POLL_S = 0.01
 
@@ -57,8 +58,6 @@ def read_start_ns(path: str) -> int | None:
 
 
 def run_scripted(bus, settings) -> None:
-    from cellguard_mocap.main import build_pose   # (main imports this module lazily)
-
     script = load_script(settings.script)
     start_file = script.data.get("start_file", "")
     # The published segments are the script's own arm (the truth uses the same radii).

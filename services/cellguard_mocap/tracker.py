@@ -33,7 +33,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from cellguard.body import (
+from cellguard.core.body import (
     HIP_CENTRE,
     SEGMENTS,
     BodyMap,

@@ -26,8 +26,8 @@ import sys
 import threading
 import time
 
-from cellguard.body import marker_key
-from cellguard.messages import now_ns
+from cellguard.core.body import marker_key
+from cellguard.runtime.messages import now_ns
 from cellguard_mocap.tracker import TrackerFrame
 
 QUEUE_DEPTH = 64

@@ -18,10 +18,10 @@ import time
 
 import numpy as np
 
-from cellguard.body import BodyMapError, parse_body_map
-from cellguard.liveliness import declare_token
-from cellguard.messages import Stamper, now_ns
-from cellguard.service import ServiceRuntime
+from cellguard.core.body import BodyMapError, parse_body_map
+from cellguard.runtime.liveliness import declare_token
+from cellguard.runtime.messages import Stamper, now_ns
+from cellguard.runtime.service import ServiceRuntime
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_mocap.arm_sources import SourceError
 from cellguard_mocap.tracker import PoseBuilder

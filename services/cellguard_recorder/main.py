@@ -5,7 +5,7 @@ to MCAP (topic = key expression, protobuf schemas embedded, each service's effec
 configuration as a metadata record ``config/<service>``). Files are never reopened: each start
 is a new run of numbered segments, ``<out>/recording-<run>-<NNNN>.mcap``, split by ``split_s``
 and ``split_bytes``, old ones deleted by ``keep_days``/``keep_bytes``; ``<out>/recording.mcap``
-links to the newest (``segments.SegmentedRecording``, ``cellguard.recording_files``). Samples
+links to the newest (``segments.SegmentedRecording``, ``cellguard.telemetry.recording_files``). Samples
 wait in Zenoh's own FIFO (``QUEUE_CAPACITY`` deep, no Python on Zenoh's threads) and the main
 loop takes them in batches every ``POLL_PERIOD_S``; the largest batch is ``queue_peak`` in
 health. A message's log time is the router's timestamp of the sample (when it reached the
@@ -13,7 +13,7 @@ bus), or the time it was taken from the queue when it carries none. Also writes
 ``workspace-<run>-<NNNN>.rrd`` (link ``workspace.rrd``): the posed robot, the arm capsules, the
 closest-point line coloured by the governor's state, and distance and override as time series
 (at ``rerun_rate_hz``). With ``metrics_port`` set, serves Prometheus metrics of the cell at
-``http://<metrics_host>:<metrics_port>/metrics`` (``cellguard.metrics``: per-hop latency
+``http://<metrics_host>:<metrics_port>/metrics`` (``cellguard.telemetry.metrics``: per-hop latency
 histograms, separation, override, states, fault counters, message rates; labels cell, robot).
 At the end of each segment a metadata record ``recorder`` holds its messages per topic.
 Inputs: every stream. Outputs: the files, the metrics endpoint, ``health/recorder``.
@@ -37,10 +37,10 @@ from dataclasses import dataclass
 
 import zenoh
 
-from cellguard.config import ConfigError, parse_service_args
-from cellguard.messages import decode
-from cellguard.service import ServiceRuntime
-from cellguard.streams import KEY_PREFIX, split_key
+from cellguard.runtime.config import ConfigError, parse_service_args
+from cellguard.runtime.messages import decode
+from cellguard.runtime.service import ServiceRuntime
+from cellguard.runtime.streams import KEY_PREFIX, split_key
 from cellguard_recorder.segments import SegmentedRecording
 
 
@@ -123,7 +123,7 @@ def run(bus, settings: RecorderSettings, *, ready_event: threading.Event | None 
             return WorkspaceView(path, urdf=settings.urdf or None, rate_hz=settings.rerun_rate_hz)
     metrics = server = None
     if settings.metrics_port:
-        from cellguard.metrics import CellMetrics, MetricsServer
+        from cellguard.telemetry.metrics import CellMetrics, MetricsServer
 
         metrics = CellMetrics(bus.cell, bus.robot)
         try:

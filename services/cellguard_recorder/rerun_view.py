@@ -8,7 +8,7 @@ import time
 import numpy as np
 import rerun as rr
 
-from cellguard.messages import vec3
+from cellguard.runtime.messages import vec3
 from cellguard.v1 import messages_pb2 as pb
 
 # Closest-point line colour by governor state.
@@ -33,7 +33,7 @@ class WorkspaceView:
     """Feeds decoded bus messages to a Rerun recording saved at ``path`` (throttled)."""
 
     def __init__(self, path: str, *, urdf: str | None = None, rate_hz: float = 25.0):
-        from cellguard.robot_model import load_robot_model
+        from cellguard.core.robot_model import load_robot_model
 
         self.model = load_robot_model(urdf)
         self.rec = rr.RecordingStream("cellguard_workspace")

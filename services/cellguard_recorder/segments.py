@@ -1,6 +1,6 @@
 """The recorder's files: one run of numbered segments that are never reopened, flushed often
 enough that a killed recorder loses at most ``flush_period_s`` of data, split by duration and
-size, old ones deleted by retention. Names and links: ``cellguard.recording_files``."""
+size, old ones deleted by retention. Names and links: ``cellguard.telemetry.recording_files``."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import os
 import time
 from collections import Counter
 
-from cellguard.recording import McapBusWriter
-from cellguard.recording_files import (RECORDING_LINK, WORKSPACE_LINK, create_exclusive, new_run, point_link,
+from cellguard.telemetry.recording import McapBusWriter
+from cellguard.telemetry.recording_files import (RECORDING_LINK, WORKSPACE_LINK, create_exclusive, new_run, point_link,
                                        prune, segment_name)
 
 

@@ -1,0 +1,46 @@
+"""The layers of the library are folders, and their rules are import-linter contracts
+(pyproject.toml [tool.importlinter]) checked here in every test run:
+
+- the math (``cellguard.core``) imports no Zenoh, no protobuf, no messages, no other layer;
+- the runtime (``cellguard.runtime``) imports no math;
+- the tools (``cellguard.tools``) over telemetry over the runtime, the math beside it;
+- only the tools import the services (``cellguard_*``); no service imports the tools;
+- the services are independent of each other.
+"""
+
+import os
+import subprocess
+import sys
+import tomllib
+
+from conftest import REPO, venv_bin
+
+CONFIG = REPO / "pyproject.toml"
+LIBRARY = REPO / "services" / "cellguard"
+LAYERS = {"core", "runtime", "telemetry", "tools"}
+GENERATED = {"v1", "egm"}             # protoc's modules: their path is the proto package's
+SHIMS = {"warmup.py"}                 # an old module path kept as a documented command
+
+
+def test_every_contract_is_kept():
+    contracts = tomllib.loads(CONFIG.read_text())["tool"]["importlinter"]["contracts"]
+    proc = subprocess.run([venv_bin("lint-imports"), "--no-cache", "--config", str(CONFIG)],
+                          cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
+    assert f"Contracts: {len(contracts)} kept, 0 broken." in proc.stdout, proc.stdout[-2000:]
+
+
+def test_the_library_is_its_layers():
+    """No module at the top of the package: a new one goes into the layer whose rules it keeps."""
+    entries = {p.name for p in LIBRARY.iterdir() if p.name not in ("__init__.py", "__pycache__", "models")}
+    assert entries == LAYERS | GENERATED | SHIMS, sorted(entries - (LAYERS | GENERATED | SHIMS))
+    for layer in LAYERS:
+        assert (LIBRARY / layer / "__init__.py").read_text().startswith('"""'), f"{layer}: say what it holds"
+
+
+def test_the_shim_runs_the_moved_command():
+    """``python -m cellguard.warmup`` (deploy/README.md, make setup) is cellguard.core.warmup's main."""
+    code = "import cellguard.warmup as shim, cellguard.core.warmup as real; print(shim.main is real.main)"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                          env={**os.environ, "CELLGUARD_NO_NUMBA": "1"})
+    assert proc.stdout.strip() == "True", proc.stderr
