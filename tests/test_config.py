@@ -79,7 +79,7 @@ def test_cpu_latency_request(tmp_path, monkeypatch):
     import logging
     import struct
 
-    from cellguard.runtime.service import request_cpu_latency
+    from cellguard.runtime.process import request_cpu_latency
 
     monkeypatch.delenv("CELLGUARD_CPU_LATENCY_US", raising=False)
     bus, _ = parse_service_args("mocap", MocapSettings, ["--cpu-latency-us", "0"])

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from cellguard.tools.launcher import _cpu_list, up
-from cellguard.runtime.service import CPU_RESUME_LATENCY_PATH, PerCpuLatency
+from cellguard.runtime.process import CPU_RESUME_LATENCY_PATH, PerCpuLatency
 from conftest import free_port, venv_bin
 
 LOG = logging.getLogger("test")

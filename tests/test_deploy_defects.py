@@ -160,7 +160,7 @@ def test_a_service_refused_sched_fifo_exits_2_and_says_why(tmp_path):
 
 def test_rlimit_rtprio_alone_gives_a_service_without_cap_sys_nice_sched_fifo(tmp_path):
     """What LimitRTPRIO=10 does for User=cellguard: SCHED_FIFO 10 without the capability."""
-    code = ("import logging, os; from cellguard.runtime.service import apply_rt_priority; "
+    code = ("import logging, os; from cellguard.runtime.process import apply_rt_priority; "
             "apply_rt_priority(10, logging.getLogger('t')); "
             "print(os.sched_getscheduler(0) == os.SCHED_FIFO, os.sched_getparam(0).sched_priority)")
     import resource

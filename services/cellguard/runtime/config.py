@@ -29,6 +29,9 @@ from dataclasses import dataclass, field, fields
 
 import json5
 
+from cellguard.runtime.logs import setup_logging
+from cellguard.runtime.process import install_stop_handlers
+
 DEFAULT_CELL = "cell1"
 DEFAULT_ROBOT = "irb120"
 DEFAULT_ZENOH_PORT = 7447
@@ -275,8 +278,6 @@ def load_bus(args: argparse.Namespace, *, file_data: dict | None = None, env=Non
 
 def parse_service_args(service: str, settings_cls, argv=None, *, description: str = ""):
     """Parse a service's command line: returns (BusSettings, settings)."""
-    from cellguard.runtime.service import install_stop_handlers
-
     install_stop_handlers()   # first: a stop request during start-up is kept, not lost
     parser = argparse.ArgumentParser(prog=f"cellguard-{service}", description=description)
     add_bus_flags(parser)
@@ -289,8 +290,6 @@ def parse_service_args(service: str, settings_cls, argv=None, *, description: st
         settings = load_settings(service, settings_cls, file_data=file_data, flags=flags)
     except ConfigError as exc:
         parser.exit(2, f"cellguard-{service}: configuration error: {exc}\n")
-    from cellguard.runtime.logs import setup_logging
-
     setup_logging(f"cellguard-{service}", bus.log_format)   # with Zenoh's own log (RUST_LOG)
     return bus, settings
 

@@ -32,7 +32,7 @@ from cellguard.runtime.messages import decode
 from cellguard.telemetry.recording_files import RECORDING_LINK, run_segments_since
 from cellguard.telemetry.hops import sensing_to_actuation_ms
 from cellguard.tools.report import compute_report, write_report
-from cellguard.runtime.service import PerCpuLatency
+from cellguard.runtime.process import PerCpuLatency
 from cellguard.runtime.streams import KEY_PREFIX, split_key
 from cellguard.v1 import messages_pb2 as pb
 
