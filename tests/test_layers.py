@@ -19,7 +19,7 @@ CONFIG = REPO / "pyproject.toml"
 LIBRARY = REPO / "services" / "cellguard"
 LAYERS = {"core", "runtime", "telemetry", "tools"}
 GENERATED = {"v1", "egm"}             # protoc's modules: their path is the proto package's
-SHIMS = {"warmup.py"}                 # an old module path kept as a documented command
+SHIMS = {"warmup.py", "service_docs.py"}   # old module paths kept as documented commands
 
 
 def test_every_contract_is_kept():
@@ -44,3 +44,11 @@ def test_the_shim_runs_the_moved_command():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                           env={**os.environ, "CELLGUARD_NO_NUMBA": "1"})
     assert proc.stdout.strip() == "True", proc.stderr
+
+
+def test_the_old_service_docs_command_still_checks_the_readmes():
+    """``python -m cellguard.service_docs`` (the README's command before the layers) runs the
+    moved renderer: exit 0 with every service README current."""
+    proc = subprocess.run([sys.executable, "-m", "cellguard.service_docs"], capture_output=True, text=True,
+                          timeout=120, cwd=REPO, env={**os.environ, "CELLGUARD_NO_NUMBA": "1"})
+    assert proc.returncode == 0, proc.stderr[-2000:]

@@ -3,10 +3,16 @@
 import json
 import math
 
+import numpy as np
 import pytest
 
+from cellguard.core.lookahead import RobotMotion
+from cellguard.core.robot_model import load_robot_model
+from cellguard.telemetry.recording import McapBusWriter
+from cellguard.v1 import messages_pb2 as pb
 from cellguard.tools.cli import main as cli_main
 from cellguard.tools.safety_report import compute, write_report
+from cellguard_emulator.trajectory import PickPlaceTrajectory
 from cellguard_governor.settings import GovernorSettings
 
 
@@ -71,10 +77,6 @@ def _program_recording(path, *, applied_percent: float, settle_after_s: float = 
     applied ``applied_percent`` but not settled on it, and the robot still runs at 100 % (the
     planner's reaction): a measure that used those samples would scale 100 % speed up as if it
     were ``applied_percent``. A StopMove is held for one second in the middle."""
-    from cellguard.recording import McapBusWriter
-    from cellguard.v1 import messages_pb2 as pb
-    from cellguard_emulator.trajectory import PickPlaceTrajectory
-
     prefix = "cellguard/@v1/cell1/irb120/"
     traj = PickPlaceTrajectory()
     frac = applied_percent / 100.0
@@ -106,11 +108,6 @@ def _program_recording(path, *, applied_percent: float, settle_after_s: float = 
 
 
 def _program_full_speed_mps(traj) -> float:
-    import numpy as np
-
-    from cellguard.lookahead import RobotMotion
-    from cellguard.robot_model import load_robot_model
-
     motion = RobotMotion(load_robot_model(None))
     return max(motion.max_surface_speed_mps(traj.position_rad(t), traj.velocity_rad_per_tau(t))
                for t in np.arange(0.0, traj.period_s, 0.004))
@@ -138,8 +135,6 @@ def test_program_speed_measured_from_a_recording_at_half_override(tmp_path, caps
 
 
 def test_program_speed_without_controller_status_is_not_checked(tmp_path, capsys):
-    from cellguard.recording import McapBusWriter
-    from cellguard.v1 import messages_pb2 as pb
 
     rec = tmp_path / "joints_only.mcap"
     with open(rec, "wb") as fh:

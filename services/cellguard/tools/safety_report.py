@@ -14,7 +14,7 @@ environment applies as it does to the service), writes to DIR (default ``safety_
 * ``protective_distance.png``: S_p split into its terms against the robot speed;
 * ``reaction_budget.png``: the reaction budget;
 * with ``--recording`` (a recording of the robot running its program), ``program_speed``: the
-  program's fastest point per 100 % override, measured (``cellguard.program_speed``), against
+  program's fastest point per 100 % override, measured (``cellguard.tools.program_speed``), against
   ``robot_speed_full_mps``; exit 1 when the program is faster than configured or when the
   recording cannot show it.
 
@@ -213,10 +213,10 @@ def write_report(settings, out_dir: str, *, recording=None) -> dict:
     configured one (``program_speed``)."""
     os.makedirs(out_dir, exist_ok=True)
     report = compute(settings)
-    if recording is not None:   # imported here: the robot model and its meshes only with --recording
-        from cellguard.lookahead import RobotMotion
-        from cellguard.program_speed import measure_program_speed, verdict
-        from cellguard.robot_model import load_robot_model
+    if recording is not None:   # imported here (start-up time): the robot model's libraries only with --recording
+        from cellguard.core.lookahead import RobotMotion
+        from cellguard.core.robot_model import load_robot_model
+        from cellguard.tools.program_speed import measure_program_speed, verdict
 
         measured = measure_program_speed(recording, RobotMotion(load_robot_model(settings.urdf or None)))
         measured["verdict"] = verdict(measured, settings.robot_speed_full_mps)

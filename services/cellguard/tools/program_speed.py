@@ -25,8 +25,8 @@ from __future__ import annotations
 
 import math
 
-from cellguard.lookahead import RobotMotion
-from cellguard.report import iter_recording
+from cellguard.core.lookahead import RobotMotion
+from cellguard.tools.report import iter_recording
 from cellguard.v1 import messages_pb2 as pb
 
 STREAMS = ("robot_state", "controller_status")
