@@ -136,10 +136,13 @@ class Wake:
 class Inbox:
     """Latest-value inputs: each subscribed key keeps only its newest sample (a ring of depth 1).
 
-    Zenoh callbacks only store the payload and its receive time in the key's slot and wake
-    the service loop; they never block and never call Zenoh. The loop calls ``wait`` and then
-    ``take`` on the streams that have something new, so a slow stage always works on the
-    newest sample. Overwritten samples are counted in ``dropped``.
+    A Zenoh callback stores the payload and its receive time in the key's slot and wakes the
+    service loop; it never blocks. The loop calls ``wait`` and then ``take`` on the streams
+    that have something new, so a slow stage always works on the newest sample. Overwritten
+    samples are counted in ``dropped``. With ``run_inline`` the callback instead runs the
+    service's step itself when the step's lock is free, and that step may call Zenoh (publish
+    its output) from the callback thread; when the lock is held the sample waits in its slot
+    as above.
     """
 
     def __init__(self):
