@@ -14,7 +14,7 @@
 3. ``loop``: the whole cell (``cellguard up``: emulated robot, every service its own process)
    with the two people over NatNet at 360 Hz, and its sensing-to-actuation latency as
    ``cellguard report`` gives it: from our receive of each frame (``latency_ms``) and from the
-   tracker's frame timestamp (``latency_from_tracker_ms``; see the README for what that start
+   tracker's frame timestamp (``latency_from_tracker_ms``; see services/cellguard_mocap/TRACKERS.md for what that start
    can and cannot include).
 
     python -m bench.bench_mocap [--seconds 10] [--cycles 2000] [--parts adapter,distance,loop]

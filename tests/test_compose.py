@@ -201,4 +201,4 @@ def test_deploy_readme_covers_the_hosts_and_clock_sync():
     text = (REPO / "deploy" / "README.md").read_text()
     for word in ("chrony", "PTP", "systemd", "compose", "make_certs.sh", "zenohd"):
         assert word in text, word
-    assert re.search(r"Deployment across hosts", (REPO / "README.md").read_text())
+    assert re.search(r"Deployment across hosts", (REPO / "docs" / "deployment.md").read_text())

@@ -15,16 +15,18 @@ closest-point line coloured by the governor's state, and distance and override a
 (at ``rerun_rate_hz``). With ``metrics_port`` set, serves Prometheus metrics of the cell at
 ``http://<metrics_host>:<metrics_port>/metrics`` (``cellguard.telemetry.metrics``: per-hop latency
 histograms, separation, override, states, fault counters, message rates; labels cell, robot).
-At the end of each segment a metadata record ``recorder`` holds its messages per topic.
+At the end of each segment a metadata record ``recorder`` holds its messages per topic. Runs,
+segments, retention and reading a recording: [SEGMENTS.md](SEGMENTS.md).
 Inputs: every stream. Outputs: the files, the metrics endpoint, ``health/recorder``.
 Failure behaviour: a payload that cannot be decoded is still recorded (it is evidence) and
 counted; the Rerun view skips it. Samples that never reached the recorder (a congested link
 drops rather than hold up the loop) are counted from the gaps in each publisher's sequence:
 ``missed_samples`` and ``missed.<stream>``. Data reaches the file every ``flush_period_s``: a recorder
-killed with SIGKILL loses at most that, and ``mcap recover`` gives back the rest. On
+killed with SIGKILL loses that much plus what still waited in its queue, and ``mcap recover``
+gives back the rest. On
 SIGINT/SIGTERM what is queued is recorded for at most ``stop_drain_s`` (what is left is
 counted, ``unrecorded_on_stop``), the files are finished, and the process has left within
-``stop_deadline_s`` of the request.
+``stop_drain_s`` + ``FINISH_BUDGET_S`` of the request (``stop_deadline_s``).
 """
 
 from __future__ import annotations
