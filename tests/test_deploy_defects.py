@@ -99,7 +99,7 @@ def test_units_with_a_read_only_system_give_numba_a_cache_the_service_can_write(
 def test_loop_units_ask_for_sched_fifo_and_allow_it_for_their_unprivileged_user(name):
     u = unit(name)
     argv = u.get("Service", "ExecStart").split()
-    assert "--rt-priority" in argv, f"{u.path.name}: the loop runs SCHED_FIFO (README latency figures)"
+    assert "--rt-priority" in argv, f"{u.path.name}: the loop runs SCHED_FIFO (bench/results/README.md latency figures)"
     priority = int(argv[argv.index("--rt-priority") + 1])
     assert u.get("Service", "User") not in (None, "root")
     ambient = u.words("Service", "AmbientCapabilities")

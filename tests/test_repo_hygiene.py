@@ -76,8 +76,9 @@ def _anchors(path: Path) -> set[str]:
 
 
 def linked_docs() -> list[Path]:
-    return [REPO / "README.md", REPO / "bench" / "results" / "README.md",
-            *sorted((REPO / "docs").glob("*.md")), *sorted((REPO / "services").glob("*/*.md"))]
+    """README.md, docs/*.md, the services' docs, bench/results/README.md: every committed
+    Markdown file (deploy/, rapid/, proto/ too)."""
+    return [p for p in committed_text_files() if p.suffix == ".md"]
 
 
 def broken_links(doc: Path) -> list[str]:
@@ -97,10 +98,11 @@ def broken_links(doc: Path) -> list[str]:
 
 
 def test_relative_markdown_links_resolve():
-    """Every relative link in README.md, docs/*.md, the services' docs and bench/results/README.md
-    points to a file that exists, and a #anchor into a Markdown file to one of its headings."""
+    """Every relative link in README.md, docs/*.md, the services' docs, bench/results/README.md
+    and every other committed Markdown file points to a file that exists, and a #anchor into a
+    Markdown file to one of its headings."""
     docs = linked_docs()
-    assert len(docs) > 10
+    assert REPO / "README.md" in docs and REPO / "docs" / "scenarios.md" in docs
     broken = [f"{d.relative_to(REPO).parent}/{b}" for d in docs for b in broken_links(d)]
     assert not broken, "broken links:\n" + "\n".join(broken)
 

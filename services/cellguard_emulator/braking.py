@@ -5,7 +5,7 @@ stopping distances and times", ISO 10218-1 annex B: axes 1-3, stop categories 0 
 33/66/100 % of maximum speed, arm extension and payload). **The IRB 120 figures were not
 reachable from here** (the project's document search found the product specification's
 other pages, 3HAC035960-001, but not that table), so the default table below is not ABB's:
-it is an assumption, stated here and in the README, and a site replaces it with its own
+it is an assumption, stated here and in services/cellguard_emulator/README.md, and a site replaces it with its own
 robot's figures (``--stopping-data FILE``, :func:`load_stopping_data`).
 
 Model. A stop ordered while the fastest joint moves at ``speed_fraction`` of its maximum

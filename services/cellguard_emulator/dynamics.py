@@ -22,7 +22,7 @@ Model (all times monotonic seconds):
   again, it resumes towards the applied override.
 * The FlexPendant's speed override (``pendant_override_percent``, 100 by default) scales the
   program's speed on top of SpeedRefresh's: target = applied x pendant / 100 (assumed; check
-  on a controller, README checklist).
+  on a controller, docs/real-controller.md checklist).
 * ``override_ignored`` (the emulator's fault of that name): the planner runs at 100 % whatever
   SpeedRefresh ordered; StopMove and a program stop still bring the path to rest.
 * Joint velocity = path speed fraction x trajectory velocity at 100 %, which the trajectory

@@ -68,8 +68,8 @@ class SendTimingConfig:
     it, and with 1 % of turns held up to 4 ms test_faults' netem-jitter check failed 3 of 9
     runs here, its observer missing the stop's actuation record, not understood). A joint frame
     goes out at the first turn that finds it due, so frames keep an 8 ms period on average with
-    a 0-2.6 ms jitter. The loop times are assumptions (not measured on a controller: README
-    checklist); ``SendTiming.PERFECT`` sends on the dot.
+    a 0-2.6 ms jitter. The loop times are assumptions (not measured on a controller: the
+    checklist in docs/real-controller.md); ``SendTiming.PERFECT`` sends on the dot.
     """
 
     mode: SendTiming = SendTiming.RAPID

@@ -70,7 +70,7 @@ CONFIG_ERROR_EXIT = 2
 def apply_rt_priority(priority: int, log: logging.Logger) -> bool:
     """SCHED_FIFO at ``priority`` for this process (and the threads it starts later).
 
-    Asked for and refused, the service does not start (exit 2): the latency the README reports
+    Asked for and refused, the service does not start (exit 2): the latency bench/results/README.md reports
     was measured with SCHED_FIFO, and a loop silently running without it is not what was
     configured. It needs RLIMIT_RTPRIO >= priority (systemd ``LimitRTPRIO=``, compose
     ``ulimits: rtprio``) or CAP_SYS_NICE."""
@@ -133,7 +133,7 @@ class PerCpuLatency:
     Why only some CPUs: on a VM whose host caps its CPU time, vCPUs that all poll when idle
     spend the whole cap, and the host then pauses the VM for ms at a time (on this 2-core VM
     the loop's samples over 5 ms rose about fivefold with every CPU polling); one polling CPU
-    keeps most of the faster wake-ups. Figures: README, latency study."""
+    keeps most of the faster wake-ups. Figures: bench/results/README.md, the loop."""
 
     def __init__(self, cpus, latency_us: int, log: logging.Logger, path: str = CPU_RESUME_LATENCY_PATH):
         self.cpus = list(cpus)
