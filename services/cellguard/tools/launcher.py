@@ -252,8 +252,8 @@ def direct_links(names) -> dict[str, str]:
     """A loopback listen endpoint for each safety-loop service. Each is a Zenoh peer that
     connects to the router and to every other one's endpoint (connects are retried until the
     other is up), so samples go straight from stage to stage, one TCP hop instead of two
-    through the router (0.05 ms less per hop here); the recorder and the status line stay
-    clients of the router. Explicit endpoints, not gossip: gossip left links unconnected."""
+    through the router (0.05 ms less per hop here); the recorder stays a client of the router,
+    and the status line subscribes on this process's own session, the router itself. Explicit endpoints, not gossip: gossip left links unconnected."""
     out = {}
     for name in names:
         with socket.socket() as s:
