@@ -3,10 +3,11 @@
 Zenoh runs on loopback: this process opens an embedded Zenoh router on the listen endpoint
 and every service connects to it. The safety loop's services (mocap, joints, distance, governor,
 abb-gateway) are Zenoh peers that also link directly to each other by explicit loopback
-endpoints (one TCP hop per stage; ``direct_links``); the recorder is a client of the router,
-and the controller emulator is not on the bus at all (a TCP server for the gateway). Across hosts every service is a client of the cell's zenohd
-(deploy/). By default the controller emulator stands in for the robot and the simulated
-person for the motion capture.
+endpoints (one TCP hop per stage; ``direct_links``); the recorder is a client of the router;
+the status line subscribes on this process's own session, the router itself; the controller
+emulator is not on the bus at all (a TCP server for the gateway). Across hosts every service
+is a client of the cell's zenohd (deploy/). By default the controller emulator stands in for
+the robot and the simulated person for the motion capture.
 """
 
 from __future__ import annotations
