@@ -7,7 +7,7 @@ import dataclasses
 
 import pytest
 
-from cellguard.tools.service_docs import SECTIONS, SERVICES, _load, readme_path, render, settings_rows
+from cellguard.tools.service_docs import SECTIONS, SERVICES, _load, notes, readme_path, render, settings_rows
 
 
 @pytest.mark.parametrize("service", sorted(SERVICES))
@@ -37,3 +37,10 @@ def test_every_service_package_points_to_a_readme_that_exists():
         init = readme_path(service).parent / "__init__.py"
         assert "README.md" in init.read_text(), init
         assert readme_path(service).exists()
+
+
+@pytest.mark.parametrize("service", sorted(SERVICES))
+def test_the_hand_written_notes_beside_a_readme_are_linked_from_it(service):
+    text = render(service)
+    for name in notes(service):
+        assert f"]({name})" in text, name

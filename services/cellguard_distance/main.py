@@ -3,8 +3,7 @@
 Behaviour: keeps the newest human pose and robot state (rings of depth 1), poses the robot
 model by the joints and computes the minimum distance between the robot's collision geometry
 and the human segments, with the closest points, robot link and human segment. Recomputed on
-each new human or robot sample. The method (capsules, meshes, bounding-volume trees):
-[METHOD.md](METHOD.md).
+each new human or robot sample.
 Inputs: ``human`` (cellguard.v1.HumanPose, 500 Hz), ``robot_state`` (cellguard.v1.RobotState,
 ~125 Hz). Outputs: ``separation`` (cellguard.v1.Separation), ``health/distance``.
 Failure behaviour: a missing, stale (older than its age limit), malformed or invalid input

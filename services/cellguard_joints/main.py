@@ -4,8 +4,7 @@ Behaviour: for every ``joints/raw`` sample from the gateway, checks it (joint co
 within limits plus a tolerance, controller sequence increasing), estimates joint velocities
 by finite differences over the controller stamps and publishes ``robot_state`` at once.
 When no valid sample arrived within ``age_limit_s`` it publishes ``robot_state`` with
-``stale = true`` every ``stale_period_s``. Joint sources and their age limits:
-[JOINT_SOURCES.md](JOINT_SOURCES.md).
+``stale = true`` every ``stale_period_s``.
 Inputs: ``joints/raw`` (cellguard.v1.JointSample, ~125 Hz). Outputs: ``robot_state``
 (cellguard.v1.RobotState), ``health/joints``.
 Failure behaviour: a malformed or invalid sample is logged with its source, counted, and

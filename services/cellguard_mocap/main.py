@@ -6,7 +6,6 @@ robot by a start file, see ``cellguard_mocap.scripted``), transforms them by ``b
 the forearm (elbow -> wrist) and hand (wrist -> hand tip) segments at ``rate_hz``. Sources
 ``natnet``, ``vicon``, ``qualisys``, ``vrpn`` and ``mock`` take whole bodies, several people,
 from a tracking system through its client library (``cellguard_mocap.tracker_source``).
-Sources, trackers, body maps and what is tested: [TRACKERS.md](TRACKERS.md).
 Inputs: the source. Outputs: ``human`` (cellguard.v1.HumanPose), ``health/mocap``.
 Failure behaviour: an unusable sample is never published (counted, logged); the distance
 service then sees the human input go stale and the governor stops the robot. A CSV that

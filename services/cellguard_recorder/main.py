@@ -15,8 +15,7 @@ closest-point line coloured by the governor's state, and distance and override a
 (at ``rerun_rate_hz``). With ``metrics_port`` set, serves Prometheus metrics of the cell at
 ``http://<metrics_host>:<metrics_port>/metrics`` (``cellguard.telemetry.metrics``: per-hop latency
 histograms, separation, override, states, fault counters, message rates; labels cell, robot).
-At the end of each segment a metadata record ``recorder`` holds its messages per topic. Runs,
-segments, retention and reading a recording: [SEGMENTS.md](SEGMENTS.md).
+At the end of each segment a metadata record ``recorder`` holds its messages per topic.
 Inputs: every stream. Outputs: the files, the metrics endpoint, ``health/recorder``.
 Failure behaviour: a payload that cannot be decoded is still recorded (it is evidence) and
 counted; the Rerun view skips it. Samples that never reached the recorder (a congested link

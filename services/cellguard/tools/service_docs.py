@@ -4,7 +4,8 @@ One place for each fact: a service's behaviour, inputs, outputs and failure beha
 its main module's docstring (``Behaviour:``, ``Inputs:``, ``Outputs:``, ``Failure behaviour:``),
 its settings in its settings dataclass (name, default, and the help text: the field's
 ``metadata["help"]`` or the comment after it). This module renders them into the five fixed
-sections; ``tests/test_service_docs.py`` fails when a README differs from its rendering, so a
+sections, with a link to each hand-written Markdown file beside the README (``notes``: longer
+prose than a docstring holds, e.g. ``cellguard_mocap/TRACKERS.md``); ``tests/test_service_docs.py`` fails when a README differs from its rendering, so a
 changed docstring or setting is a changed README. After changing either:
 
     .venv/bin/python -m cellguard.tools.service_docs --write
@@ -71,6 +72,12 @@ def _load(spec: str):
     return getattr(importlib.import_module(module), attr)
 
 
+def notes(service: str) -> list[str]:
+    """The hand-written Markdown files beside a service's README (names, sorted)."""
+    folder = SERVICES_DIR / SERVICES[service][0]
+    return sorted(p.name for p in folder.glob("*.md") if p.name != "README.md")
+
+
 def render(service: str) -> str:
     package, main_module, settings_spec = SERVICES[service]
     title, sections = docstring_sections(importlib.import_module(main_module).__doc__ or "")
@@ -79,6 +86,9 @@ def render(service: str) -> str:
              f"<!-- Rendered by `python -m cellguard.tools.service_docs --write` from {main_module}'s docstring and "
              f"{settings_spec.replace(':', '.')}: edit those, then render again (tests/test_service_docs.py "
              "checks). -->", "", _markdown(title.split(":", 1)[-1].strip()).rstrip(".") + ".", ""]
+    if notes(service):
+        lines += ["Longer notes, written by hand beside this file: "
+                  + ", ".join(f"[{name}]({name})" for name in notes(service)) + ".", ""]
     for name in ("Behaviour", "Inputs", "Outputs"):
         lines += [f"## {name}", "", _markdown(sections.get(name, "(not documented in the module)")), ""]
     lines += ["## Configuration", "",
