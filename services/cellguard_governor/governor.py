@@ -9,21 +9,24 @@ State machine (published on ``health/governor`` with the reason of each transiti
     FAULT (latched) --operator reset, fault gone for reset_quiet_s--> STOP, restart hold
 
 Each decision (one per separation, robot state or human sample that changes the picture, and
-one per timer tick while an input is missing) is, in order:
+one per timer tick while an input is missing) is, in order (``Governor._decide``, one method
+per step):
 
 1. fail-safe checks: every input present, fresh (age limit), valid (finite, in range,
    sequence increasing per source, stamp not in the future) and consistent (two sources of the
    same quantity agree within a tolerance). Any failure: override 0, state FAULT, fault class
-   named; classes in ``latch_faults`` stay FAULT until ``request_reset``.
-2. the separation used: the measured one, or with look-ahead the minimum of it and the
-   predicted separation over the horizon.
-3. the law: lasota alpha(d), or the largest override keeping d >= S_p (iso15066).
-4. comfort, each of which can only lower the override: a margin below the law's limit
-   (``command_margin_m``), anticipated deceleration (with the protective stop judged by the
-   law as it will be once the commands in flight have acted), the re-acceleration limit, and
-   the restart hold (after a stop, the separation must stay above
-   the stop threshold plus a hysteresis for ``restart_hold_s``). So no ramp ever makes the
-   override higher than the law allows at that instant, and no ramp delays a stop.
+   named; classes in ``latch_faults`` stay FAULT until ``request_reset``. Each input's own
+   checks run as it arrives (``on_<input>``), the stored inputs' at the decision
+   (``_checked_inputs``).
+2. the separation used (``_separation_used``): the measured one, or with look-ahead the
+   minimum of it and the predicted separation over the horizon.
+3. the law (``_law``): lasota alpha(d), or the largest override keeping d >= S_p (iso15066).
+4. comfort (``_comfort``), each of which can only lower the override, in this order: a margin
+   below the law's limit (``command_margin_m``), anticipated deceleration (with the protective
+   stop judged by the law as it will be once the commands in flight have acted), the restart
+   hold (after a stop, the separation must stay above the stop threshold plus a hysteresis for
+   ``restart_hold_s``), and the re-acceleration limit. So no ramp ever makes the override
+   higher than the law allows at that instant, and no ramp delays a stop.
 
 Speed supervision (``speed_supervision``, where the governor has the robot model): every robot
 state also checks that the robot's fastest point, from the joint displacement over
@@ -48,7 +51,9 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -86,6 +91,29 @@ class ResetOutcome:
 class _Latest:
     msg: object
     receive_ns: int
+
+
+class _RobotNow(NamedTuple):
+    """The robot at a decision: joints (rad), joint velocities (rad/s), how fast the point
+    closest to the person moves towards them and how fast its fastest surface point moves."""
+    q: np.ndarray | None
+    qd: np.ndarray | None
+    toward_mps: float
+    max_mps: float
+
+
+_NO_ROBOT = _RobotNow(None, None, 0.0, 0.0)   # a configuration without the robot state
+
+
+class _Law(NamedTuple):
+    """The law's verdict: its override at the separation used (%), the law as a function of a
+    separation (m -> %) as it is now (``at``) and as it will be once the commands in flight
+    have acted (``then``; the same as ``at`` unless the protective stop is what S_p relies
+    on), and S_p (iso15066; NaN for lasota)."""
+    percent: float
+    at: Callable[[float], float]
+    then: Callable[[float], float]
+    protective_distance_m: float = math.nan
 
 
 class _WindowMax:
@@ -187,7 +215,7 @@ class Governor:
         self._inflight = _WindowMax(int(s.reaction_time_s * 1e9))
         # the controller's applied override (controller_status)
         self.status: pb.ControllerStatus | None = None
-        self._commanded: deque = deque()     # (now, override %) over controller_reaction_s
+        self._commanded: deque = deque()     # (now_ns, override %) over controller_reaction_s
         self._ease_lead_s = s.ease_lead
         self._ease_rate = s.ease_rate_percent_per_s
         # without a lead, tau = 0 gives the law itself: not worth a law evaluation per decision
@@ -212,32 +240,32 @@ class Governor:
         return f"{self.reason}; {off}" if off else self.reason
 
     # ------------------------------------------------------------------ inputs
-    def on_separation(self, sep: pb.Separation, now: int) -> pb.SpeedCommand:
+    def on_separation(self, sep: pb.Separation, now_ns: int) -> pb.SpeedCommand:
         """A new separation: the decision for it."""
-        self.last_sep_ns = now
+        self.last_sep_ns = now_ns
         cmd = pb.SpeedCommand(human_stamp_ns=sep.human_stamp_ns, joints_stamp_ns=sep.joints_stamp_ns,
                               trigger=sep.trigger, distance_m=math.nan, measured_distance_m=math.nan,
                               protective_distance_m=math.nan)
         try:
-            self._check_header("separation", sep.header, now, self.settings.separation_age_limit_s)
-            self._seps[sep.header.source_id] = _Latest(sep, now)
+            self._check_header("separation", sep.header, now_ns, self.settings.separation_age_limit_s)
+            self._seps[sep.header.source_id] = _Latest(sep, now_ns)
             if not sep.valid:
                 raise Fault("invalid", f"no valid separation: {sep.error}")
             d = sep.distance_m
             if not math.isfinite(d) or d < 0:
                 raise Fault("invalid", f"separation distance {d} is not a finite non-negative number")
-            self._check_separation_sources(sep, now)
-            return self._decide(cmd, sep, 0.0 if sep.penetrating else d, now)
+            self._check_separation_sources(sep, now_ns)
+            return self._decide(cmd, sep, 0.0 if sep.penetrating else d, now_ns)
         except Fault as f:
-            return self._fault(cmd, f, now)
+            return self._fault(cmd, f, now_ns)
         except Exception as exc:   # a bug must stop the robot, not the governor
-            return self._fault(cmd, Fault("internal", f"{type(exc).__name__}: {exc}"), now)
+            return self._fault(cmd, Fault("internal", f"{type(exc).__name__}: {exc}"), now_ns)
 
-    def on_robot_state(self, rs: pb.RobotState, now: int) -> pb.SpeedCommand | None:
+    def on_robot_state(self, rs: pb.RobotState, now_ns: int) -> pb.SpeedCommand | None:
         """Store a robot state; a stop command at once if it is faulty or the robot moves faster
         than the commanded override allows (speed supervision), else None."""
         try:
-            self._check_header("robot_state", rs.header, now, self.settings.robot_age_limit_s)
+            self._check_header("robot_state", rs.header, now_ns, self.settings.robot_age_limit_s)
             if rs.stale:
                 raise Fault("stale", "robot state is stale (no joint sample within its age limit)")
             q_list, qd_list = list(rs.positions_rad), list(rs.velocities_rad_s)
@@ -261,12 +289,12 @@ class Governor:
             self.robot = None
             self._joint_hist.clear()     # a gap: the next speed starts from fresh samples
             self._speed_over_since_ns = 0
-            return self._fault(self._empty_cmd(pb.Separation.ROBOT), f, now)
+            return self._fault(self._empty_cmd(pb.Separation.ROBOT), f, now_ns)
         if window is not None:
             try:
                 self._judge_speed(rs.joints_stamp_ns, window[0], window[2], self._snapshot.other_max_surface_speed_mps)
             except Fault as f:
-                return self._fault(self._empty_cmd(pb.Separation.ROBOT), f, now)
+                return self._fault(self._empty_cmd(pb.Separation.ROBOT), f, now_ns)
         return None
 
     def _speed_window(self, stamp_ns: int, q: np.ndarray):
@@ -290,7 +318,7 @@ class Governor:
         velocity, in the newest pose.
 
         Allowed: robot_speed_full_mps x (the largest override in force at any time from
-        ``speed_grace`` before the window's first sample until now) / 100 + the tolerance.
+        ``speed_grace`` before the window's first sample until now_ns) / 100 + the tolerance.
         The controller may still act on an older command that long after a newer one
         (transport, reaction, braking from it), so a decrease is judged only once that time has
         passed. Before the first command, and until the grace has passed after it, the robot's
@@ -311,9 +339,9 @@ class Governor:
             return None                  # no command, or within the grace after the first
         return t0, (q - q0) * (1e9 / dt_ns), dt_ns
 
-    def _judge_speed(self, stamp_ns: int, t0: int, dt_ns: int, speed: float) -> None:
+    def _judge_speed(self, stamp_ns: int, t0_ns: int, dt_ns: int, speed: float) -> None:
         s = self.settings
-        since = t0 - self._speed_grace_ns
+        since = t0_ns - self._speed_grace_ns
         override = self._speed_cmds.max_since(since)
         allowed = s.robot_speed_full_mps * override / 100.0 + s.speed_tolerance_mps
         self.speed_mps, self.speed_allowed_mps = speed, allowed
@@ -340,11 +368,11 @@ class Governor:
                     f"({s.robot_speed_full_mps:.2f} m/s x {override:.1f} %, the largest commanded over the "
                     f"{s.speed_grace * 1000:.0f} ms before the window, + {s.speed_tolerance_mps:.2f} m/s tolerance)")
 
-    def on_human(self, pose: pb.HumanPose, now: int) -> pb.SpeedCommand | None:
+    def on_human(self, pose: pb.HumanPose, now_ns: int) -> pb.SpeedCommand | None:
         """Store a human pose (per source); a stop command at once if faulty, else None."""
         src = pose.header.source_id
         try:
-            self._check_header("human", pose.header, now, self.settings.human_age_limit_s)
+            self._check_header("human", pose.header, now_ns, self.settings.human_age_limit_s)
             if not pose.segments:
                 raise Fault("invalid", f"human pose from {src!r} has no segments")
             names, a, b, r = [], [], [], []
@@ -358,14 +386,14 @@ class Governor:
                 raise Fault("invalid", f"human pose from {src!r} holds NaN or a negative radius")
             motion = self._human_motion.setdefault(src, HumanMotion(self.settings.human_speed_window_s))
             motion.add(pose.header.stamp_ns, names, a, b, r)
-            self._humans[src] = _Latest(pose, now)
-            self._check_human_sources(pose, now)
+            self._humans[src] = _Latest(pose, now_ns)
+            self._check_human_sources(pose, now_ns)
         except Fault as f:
             self._humans.pop(src, None)
-            return self._fault(self._empty_cmd(pb.Separation.HUMAN), f, now)
+            return self._fault(self._empty_cmd(pb.Separation.HUMAN), f, now_ns)
         return None
 
-    def on_controller_status(self, st: pb.ControllerStatus, now: int) -> pb.SpeedCommand | None:
+    def on_controller_status(self, st: pb.ControllerStatus, now_ns: int) -> pb.SpeedCommand | None:
         """The override the controller's motion task applied: a stop at once (fault
         ``override_not_applied``) when, while the program runs and StopMove does not hold the
         robot, it matches (within the tolerance) none of the overrides this governor commanded
@@ -375,29 +403,29 @@ class Governor:
             key = ("controller_status", st.header.source_id)
             if self.status is not None and self.status.header.source_id == st.header.source_id and \
                     st.header.seq <= self._seq.get(key, 0) and \
-                    now - self.status.header.stamp_ns > s.controller_status_age_limit_s * 1e9:
+                    now_ns - self.status.header.stamp_ns > s.controller_status_age_limit_s * 1e9:
                 # A restarted gateway numbers its status frames from 1 again. After its old stream
                 # went stale (which stopped the robot already) a lower sequence is a new
                 # incarnation, not a replay: start its sequence afresh, as the gateway's command
                 # gate does for a restarted governor. Within the age limit it stays a fault.
                 del self._seq[key]
-            self._check_header("controller_status", st.header, now, s.controller_status_age_limit_s)
+            self._check_header("controller_status", st.header, now_ns, s.controller_status_age_limit_s)
             self.status = st
-            problem = self._override_disagreement(st, now)
+            problem = self._override_disagreement(st, now_ns)
             if problem is not None:
                 raise Fault("override_not_applied", f"{problem} (the controller reacts within "
                                                     f"{s.controller_reaction_s * 1000:.0f} ms)")
         except Fault as f:
-            return self._fault(self._empty_cmd(pb.Separation.TIMER), f, now)
+            return self._fault(self._empty_cmd(pb.Separation.TIMER), f, now_ns)
         return None
 
-    def _override_disagreement(self, st: pb.ControllerStatus, now: int) -> str | None:
+    def _override_disagreement(self, st: pb.ControllerStatus, now_ns: int) -> str | None:
         """Why the applied override disagrees with the commanded one, or None."""
         if st.program_state != pb.ControllerStatus.PROGRAM_RUNNING or st.held == pb.ControllerStatus.TRI_TRUE:
             return None     # the robot cannot move: nothing to disagree about (yet)
         window_ns = int(self.settings.controller_reaction_s * 1e9)
         # keep the command in force at the window's start and every one since
-        while len(self._commanded) > 1 and self._commanded[1][0] <= now - window_ns:
+        while len(self._commanded) > 1 and self._commanded[1][0] <= now_ns - window_ns:
             self._commanded.popleft()
         if not self._commanded:
             return None
@@ -413,39 +441,39 @@ class Governor:
                     f"{st.commanded_override_percent:.1f} %)")
         return None
 
-    def on_malformed(self, stream: str, error: str, now: int) -> pb.SpeedCommand:
+    def on_malformed(self, stream: str, error: str, now_ns: int) -> pb.SpeedCommand:
         """An undecodable or wrong-type message on an input stream."""
-        return self._fault(self._empty_cmd(pb.Separation.TIMER), Fault("malformed", f"malformed {stream}: {error}"), now)
+        return self._fault(self._empty_cmd(pb.Separation.TIMER), Fault("malformed", f"malformed {stream}: {error}"), now_ns)
 
-    def on_timer(self, now: int) -> pb.SpeedCommand | None:
+    def on_timer(self, now_ns: int) -> pb.SpeedCommand | None:
         """Called every period: a stop command when an input is missing or stale (or a fault is
         latched), else None (commands go out with each new separation)."""
         s = self.settings
         cmd = self._empty_cmd(pb.Separation.TIMER)
         if self.last_sep_ns == 0:
             if self.state == "INIT":
-                return self._init_stop(cmd, "no separation yet", now)
-            return self._fault(cmd, Fault("missing", "no separation yet"), now)
-        age_s = (now - self.last_sep_ns) * 1e-9
+                return self._init_stop(cmd, "no separation yet", now_ns)
+            return self._fault(cmd, Fault("missing", "no separation yet"), now_ns)
+        age_s = (now_ns - self.last_sep_ns) * 1e-9
         if age_s > s.separation_age_limit_s:
-            return self._fault(cmd, Fault("missing", f"no separation for {age_s * 1000:.0f} ms"), now)
+            return self._fault(cmd, Fault("missing", f"no separation for {age_s * 1000:.0f} ms"), now_ns)
         if s.needs_robot_state and self.robot is not None:
-            ra = (now - self.robot.header.stamp_ns) * 1e-9
+            ra = (now_ns - self.robot.header.stamp_ns) * 1e-9
             if ra > s.robot_age_limit_s:
-                return self._fault(cmd, Fault("stale", f"robot state is {ra * 1000:.0f} ms old"), now)
+                return self._fault(cmd, Fault("stale", f"robot state is {ra * 1000:.0f} ms old"), now_ns)
         if s.needs_human and self._humans:
             newest = max(h.msg.header.stamp_ns for h in self._humans.values())
-            ha = (now - newest) * 1e-9
+            ha = (now_ns - newest) * 1e-9
             if ha > s.human_age_limit_s:
-                return self._fault(cmd, Fault("stale", f"human pose is {ha * 1000:.0f} ms old"), now)
+                return self._fault(cmd, Fault("stale", f"human pose is {ha * 1000:.0f} ms old"), now_ns)
         if self.status is not None:
-            sa = (now - self.status.header.stamp_ns) * 1e-9
+            sa = (now_ns - self.status.header.stamp_ns) * 1e-9
             if sa > s.controller_status_age_limit_s:
-                return self._fault(cmd, Fault("stale", f"controller status is {sa * 1000:.0f} ms old"), now)
+                return self._fault(cmd, Fault("stale", f"controller status is {sa * 1000:.0f} ms old"), now_ns)
         elif s.require_controller_status:
-            return self._fault(cmd, Fault("missing", "no controller status yet (require_controller_status)"), now)
+            return self._fault(cmd, Fault("missing", "no controller status yet (require_controller_status)"), now_ns)
         if self.latched:
-            return self._fault(cmd, None, now)
+            return self._fault(cmd, None, now_ns)
         return None
 
     def next_expiry_ns(self) -> int:
@@ -466,15 +494,15 @@ class Governor:
         return out
 
     # ------------------------------------------------------------------ reset
-    def request_reset(self, now: int) -> ResetOutcome:
+    def request_reset(self, now_ns: int) -> ResetOutcome:
         """Operator reset of a latched fault; refused while the fault is still present."""
         s = self.settings
         if not self.latched:
             return ResetOutcome(False, self.state, "nothing to reset: no fault is latched", self.fault)
         fault = self.fault
-        if now - self.last_fault_ns < s.reset_quiet_s * 1e9 or self.last_valid_ns <= self.last_fault_ns:
+        if now_ns - self.last_fault_ns < s.reset_quiet_s * 1e9 or self.last_valid_ns <= self.last_fault_ns:
             return ResetOutcome(False, self.state, f"refused: the fault is still present ({self.reason})", fault)
-        if (now - self.last_valid_ns) * 1e-9 > s.separation_age_limit_s:
+        if (now_ns - self.last_valid_ns) * 1e-9 > s.separation_age_limit_s:
             return ResetOutcome(False, self.state, "refused: no valid input just now", fault)
         self.latched = False
         self.fault = ""
@@ -484,9 +512,9 @@ class Governor:
         return ResetOutcome(True, self.state, f"reset accepted: latched fault {fault!r} cleared; restart after the hold", fault)
 
     # ------------------------------------------------------------------ checks
-    def _check_header(self, stream: str, h, now: int, age_limit_s: float) -> None:
+    def _check_header(self, stream: str, h, now_ns: int, age_limit_s: float) -> None:
         src = h.source_id
-        age_s = (now - h.stamp_ns) * 1e-9
+        age_s = (now_ns - h.stamp_ns) * 1e-9
         # The sequence first: every message seen counts, also one refused below for its clock,
         # so that the same message delivered again later (then inside the clock tolerance) is
         # a repeat, not a first delivery.
@@ -505,7 +533,7 @@ class Governor:
         """How fast two measurements of the same separation may drift apart (m/s)."""
         return ISO13855_K_REACH_MPS + self.settings.robot_speed_full_mps
 
-    def _check_separation_sources(self, sep: pb.Separation, now: int) -> None:
+    def _check_separation_sources(self, sep: pb.Separation, now_ns: int) -> None:
         if len(self._seps) < 2:
             return
         tol = self.settings.consistency_tolerance_m
@@ -513,7 +541,7 @@ class Governor:
             o = other.msg
             if src == sep.header.source_id:
                 continue
-            if (now - o.header.stamp_ns) * 1e-9 > self.settings.separation_age_limit_s:
+            if (now_ns - o.header.stamp_ns) * 1e-9 > self.settings.separation_age_limit_s:
                 del self._seps[src]
                 continue
             if not o.valid:
@@ -525,7 +553,7 @@ class Governor:
                 raise Fault("inconsistent", f"separation sources {sep.header.source_id!r} and {src!r} disagree: "
                                             f"{d1 * 1000:.0f} mm vs {d2 * 1000:.0f} mm")
 
-    def _check_human_sources(self, pose: pb.HumanPose, now: int) -> None:
+    def _check_human_sources(self, pose: pb.HumanPose, now_ns: int) -> None:
         if len(self._humans) < 2:
             return
         tol = self.settings.consistency_tolerance_m
@@ -535,7 +563,7 @@ class Governor:
             o = other.msg
             if src == pose.header.source_id:
                 continue
-            if (now - o.header.stamp_ns) * 1e-9 > self.settings.human_age_limit_s:
+            if (now_ns - o.header.stamp_ns) * 1e-9 > self.settings.human_age_limit_s:
                 del self._humans[src]
                 continue
             dt = abs(pose.header.stamp_ns - o.header.stamp_ns) * 1e-9
@@ -551,11 +579,11 @@ class Governor:
                     raise Fault("inconsistent", f"human sources {pose.header.source_id!r} and {src!r} disagree on "
                                                 f"{person or 'the person'}'s {sg.name} by {gap * 1000:.0f} mm")
 
-    def _fresh_human(self, now: int):
+    def _fresh_human(self, now_ns: int):
         """The newest usable human estimate (HumanEstimate) or a Fault."""
         best = None
         for src, latest in self._humans.items():
-            if (now - latest.msg.header.stamp_ns) * 1e-9 <= self.settings.human_age_limit_s:
+            if (now_ns - latest.msg.header.stamp_ns) * 1e-9 <= self.settings.human_age_limit_s:
                 if best is None or latest.msg.header.stamp_ns > best[1].msg.header.stamp_ns:
                     best = (src, latest)
         if best is None:
@@ -563,15 +591,96 @@ class Governor:
         est = self._human_motion[best[0]].estimate()
         return est
 
-    def _robot_inputs(self, now: int):
+    def _robot_inputs(self, now_ns: int):
         if self.robot is None:
             raise Fault("missing", "no robot state (needed for the robot speed)")
-        age_s = (now - self.robot.header.stamp_ns) * 1e-9
+        age_s = (now_ns - self.robot.header.stamp_ns) * 1e-9
         if age_s > self.settings.robot_age_limit_s:
             raise Fault("stale", f"robot state is {age_s * 1000:.1f} ms old")
         return self._robot_q, self._robot_qd
 
     # ------------------------------------------------------------------ decision
+    def _decide(self, cmd: pb.SpeedCommand, sep: pb.Separation, d_meas_m: float, now_ns: int) -> pb.SpeedCommand:
+        """The decision for a separation that passed its own checks, in the steps of the module
+        docstring: (1) the fail-safe checks of the stored inputs it needs, (2) the separation
+        used, (3) the law, (4) comfort; then the command, a stop while a fault is latched.
+        A failed check raises Fault (``on_separation`` stops with it)."""
+        est, robot = self._checked_inputs(sep, now_ns)
+        d_used_m, v_h_mps = self._separation_used(d_meas_m, est, robot)
+        cmd.measured_distance_m = d_meas_m
+        cmd.distance_m = d_used_m
+        law = self._law(d_used_m, robot.toward_mps, v_h_mps, now_ns)
+        if self.is_iso:
+            cmd.protective_distance_m = law.protective_distance_m
+        cmd.law_override_percent = law.percent
+        out, reason, eased = self._comfort(law, d_used_m, d_meas_m, now_ns)
+        self.started = True
+        self.last_valid_ns = now_ns
+        if self.latched:
+            return self._fault(cmd, None, now_ns)
+        # Only the law (or the hold after its stop) stops the robot at once; an override the
+        # easing brought to 0 goes out as run at 0 %, which the robot follows along its ramp.
+        stop_now = law.percent <= 0.0 or self.holding or not eased
+        return self._emit(cmd, out, d_used_m, d_meas_m, reason, now_ns, stop_now=stop_now)
+
+    # 1. fail-safe checks (of the stored inputs; each input's own are in on_<input>)
+    def _checked_inputs(self, sep: pb.Separation, now_ns: int) -> tuple[object, _RobotNow]:
+        """Step 1: the stored inputs this configuration needs, each present and fresh: the
+        newest human estimate (or None when not needed), then the robot's motion at the
+        separation's robot point (``_NO_ROBOT`` when not needed). Raises Fault otherwise."""
+        s = self.settings
+        est = self._fresh_human(now_ns) if s.needs_human else None
+        robot = self._robot_now(sep, now_ns) if s.needs_robot_state else _NO_ROBOT
+        return est, robot
+
+    def _robot_now(self, sep: pb.Separation, now_ns: int) -> _RobotNow:
+        """The robot's joints and speeds for this separation: how fast its closest point moves
+        towards the person (never below 0; the point's full speed when the two touch and there
+        is no direction) and how fast its fastest surface point moves. Raises Fault when the
+        robot state is missing or stale or the separation names an unknown robot body."""
+        q, qd = self._robot_inputs(now_ns)
+        snap = self._snapshot
+        r, h = sep.robot_point, sep.human_point
+        nx, ny, nz = h.x - r.x, h.y - r.y, h.z - r.z
+        norm = math.sqrt(nx * nx + ny * ny + nz * nz)
+        try:
+            link = self.motion.body_link_index(sep.robot_link) if sep.robot_link else 0
+        except UnknownName as exc:
+            raise Fault("invalid", f"separation names an unknown robot body: {exc}") from None
+        if snap is None:
+            raise Fault("missing", "no robot state (needed for the robot speed)")
+        if norm > 1e-9:
+            toward = snap.speed_toward(link, r.x, r.y, r.z, nx / norm, ny / norm, nz / norm)
+        else:   # touching: no direction; the point's full speed
+            toward = snap.speed(link, r.x, r.y, r.z)
+        return _RobotNow(q, qd, max(0.0, toward), snap.max_surface_speed_mps)
+
+    # 2. the separation used
+    def _separation_used(self, d_meas_m: float, est, robot: _RobotNow) -> tuple[float, float]:
+        """Step 2: (the separation used, m; the human speed v_h, m/s). The separation used is
+        the measured one, or with look-ahead the smaller of it and the predicted minimum over
+        the horizon (geometric: the robot's joints advanced, the person's segments grown or
+        moved; bound: the measured one shrunk by both speeds), never below 0."""
+        s = self.settings
+        horizon_s = s.horizon_s
+        v_h_mps = self._human_speed(d_meas_m, est, horizon_s)
+        if not (s.lookahead and horizon_s > 0):
+            return d_meas_m, v_h_mps
+        if s.lookahead_method == "geometric":
+            if est is None or not len(est.names):
+                raise Fault("missing", "no human pose for the look-ahead")
+            try:
+                d_pred_m = geometric_min_separation_m(self.workspace, self.motion, robot.q, robot.qd, est,
+                                                      horizon_s=horizon_s, steps=s.lookahead_steps,
+                                                      mode=s.human_prediction, human_speed_mps=v_h_mps,
+                                                      robot_speed_max_mps=robot.max_mps)
+            except InvalidInput as exc:
+                raise Fault("invalid", f"look-ahead: {exc}") from None
+        else:
+            d_pred_m = bound_min_separation_m(d_meas_m, horizon_s=horizon_s, human_speed_mps=v_h_mps,
+                                              robot_speed_max_mps=robot.max_mps)
+        return max(0.0, min(d_meas_m, d_pred_m)), v_h_mps
+
     def _human_speed(self, d_m: float, est, horizon_s: float) -> float:
         """v_h for the look-ahead growth: measured (at least the floor), fixed, or ISO 13855
         (2.0 m/s when the person could be within 0.5 m during the horizon, else 1.6 m/s)."""
@@ -584,159 +693,138 @@ class Governor:
             return max(est.speed_mps, s.human_speed_min_mps)
         return ISO13855_K_REACH_MPS if d_m < ISO13855_SWITCH_M + ISO13855_K_WALK_MPS * horizon_s else ISO13855_K_WALK_MPS
 
-    def _decide(self, cmd: pb.SpeedCommand, sep: pb.Separation, d_meas: float, now: int) -> pb.SpeedCommand:
-        s = self.settings
-        est = self._fresh_human(now) if s.needs_human else None
-        robot_toward = robot_max = 0.0
-        if s.needs_robot_state:
-            q, qd = self._robot_inputs(now)
-            snap = self._snapshot
-            r, h = sep.robot_point, sep.human_point
-            nx, ny, nz = h.x - r.x, h.y - r.y, h.z - r.z
-            norm = math.sqrt(nx * nx + ny * ny + nz * nz)
-            try:
-                link = self.motion.body_link_index(sep.robot_link) if sep.robot_link else 0
-            except UnknownName as exc:
-                raise Fault("invalid", f"separation names an unknown robot body: {exc}") from None
-            if snap is None:
-                raise Fault("missing", "no robot state (needed for the robot speed)")
-            if norm > 1e-9:
-                robot_toward = snap.speed_toward(link, r.x, r.y, r.z, nx / norm, ny / norm, nz / norm)
-            else:   # touching: no direction; the point's full speed
-                robot_toward = snap.speed(link, r.x, r.y, r.z)
-            robot_toward = max(0.0, robot_toward)
-            robot_max = snap.max_surface_speed_mps
-
-        # 2. the separation used
-        d_used = d_meas
-        horizon = s.horizon_s
-        v_h = self._human_speed(d_meas, est, horizon)
-        if s.lookahead and horizon > 0:
-            if s.lookahead_method == "geometric":
-                if est is None or not len(est.names):
-                    raise Fault("missing", "no human pose for the look-ahead")
-                try:
-                    d_pred = geometric_min_separation_m(self.workspace, self.motion, q, qd, est, horizon_s=horizon,
-                                                        steps=s.lookahead_steps, mode=s.human_prediction,
-                                                        human_speed_mps=v_h, robot_speed_max_mps=robot_max)
-                except InvalidInput as exc:
-                    raise Fault("invalid", f"look-ahead: {exc}") from None
-            else:
-                d_pred = bound_min_separation_m(d_meas, horizon_s=horizon, human_speed_mps=v_h,
-                                                robot_speed_max_mps=robot_max)
-            d_used = max(0.0, min(d_meas, d_pred))
-        cmd.measured_distance_m = d_meas
-        cmd.distance_m = d_used
-
-        # 3. the law
+    # 3. the law
+    def _law(self, d_used_m: float, robot_toward_mps: float, v_h_mps: float, now_ns: int) -> _Law:
+        """Step 3: the law's override at the separation used, and the law as a function of the
+        separation for the comfort steps (``_Law``): lasota's alpha(d), or with iso15066 the
+        largest override keeping the separation >= S_p."""
         if self.is_iso:
-            inflight = self._inflight.max(now)
-            measured_vh = v_h if s.human_speed == "measured" else None
-            frac, sp = iso_override(d_used, self.iso, robot_speed_measured_mps=robot_toward,
-                                    inflight_fraction=inflight, human_speed_mps=measured_vh,
-                                    reaction_covered=s.lookahead)
-            law = 100.0 * frac
+            return self._iso_law(d_used_m, robot_toward_mps, v_h_mps, now_ns)
 
-            def law_at(d, _iso=self.iso, _v=robot_toward, _i=inflight, _h=measured_vh, _c=s.lookahead):
-                return 100.0 * iso_override(d, _iso, robot_speed_measured_mps=_v, inflight_fraction=_i,
-                                            human_speed_mps=_h, reaction_covered=_c)[0]
+        def law_at(d, _p=self.lasota):
+            return lasota_override_percent(d, _p)
+        return _Law(lasota_override_percent(d_used_m, self.lasota), law_at, law_at)
 
-            if s.stops_protect:
-                def law_then(d, _iso=self.iso, _h=measured_vh, _c=s.lookahead):
-                    # once the commands in flight have acted: the robot at the speed commanded
-                    return 100.0 * iso_override(d, _iso, human_speed_mps=_h, reaction_covered=_c)[0]
-            else:
-                law_then = law_at
-            cmd.protective_distance_m = sp
+    def _iso_law(self, d_used_m: float, robot_toward_mps: float, v_h_mps: float, now_ns: int) -> _Law:
+        """iso15066: S_p with the robot's measured speed towards the person, never below what
+        the overrides in flight imply; the human speed measured only when so configured. With
+        the protective stop the law then is without the in-flight floor (the robot at the
+        speed commanded, once the commands in flight have acted)."""
+        s = self.settings
+        inflight = self._inflight.max(now_ns)
+        measured_vh = v_h_mps if s.human_speed == "measured" else None
+        frac, sp = iso_override(d_used_m, self.iso, robot_speed_measured_mps=robot_toward_mps,
+                                inflight_fraction=inflight, human_speed_mps=measured_vh,
+                                reaction_covered=s.lookahead)
+
+        def law_at(d, _iso=self.iso, _v=robot_toward_mps, _i=inflight, _h=measured_vh, _c=s.lookahead):
+            return 100.0 * iso_override(d, _iso, robot_speed_measured_mps=_v, inflight_fraction=_i,
+                                        human_speed_mps=_h, reaction_covered=_c)[0]
+
+        if s.stops_protect:
+            def law_then(d, _iso=self.iso, _h=measured_vh, _c=s.lookahead):
+                # once the commands in flight have acted: the robot at the speed commanded
+                return 100.0 * iso_override(d, _iso, human_speed_mps=_h, reaction_covered=_c)[0]
         else:
-            law = lasota_override_percent(d_used, self.lasota)
-
-            def law_at(d, _p=self.lasota):
-                return lasota_override_percent(d, _p)
             law_then = law_at
-        cmd.law_override_percent = law
+        return _Law(100.0 * frac, law_at, law_then, sp)
 
-        # 4. comfort: each step can only lower the override
-        out = law
-        reason = ""
-        # anticipated deceleration: where the measured separation shrinks at rate ddot, the
-        # override stays below law(d + ddot (lead + tau) - margin) + rate tau, so that it never
-        # has to fall faster than ``rate``; with a lead (the delay before a command acts) the
-        # override path brings the robot near rest by the time the law calls for the stop. With
-        # the protective stop (``protective_action: stop``) the law anticipated is the law once
-        # the commands in flight have acted (``law_then``: without today's in-flight floor,
-        # which is 0 below S_p at full speed), over a lead of the whole flight, so that no
-        # command becomes a floor the separation will then be short of; the law itself, with
-        # that floor, still bounds the command below. With the override as the protective
-        # action the anticipation keeps the floor: its early 0 is what brings a 0.6 s-late
-        # override to rest before the law's stop.
-        lead, rate, margin = self._ease_lead_s, self._ease_rate, s.command_margin_m
-        eased = False
-        ddot = max(self._separation_rate(now, d_meas), -self._motion_bound_mps())
+    # 4. comfort
+    def _comfort(self, law: _Law, d_used_m: float, d_meas_m: float, now_ns: int) -> tuple[float, str, bool]:
+        """Step 4: comfort, each step of which can only lower the override: the margin below
+        the law's limit, the anticipated deceleration, the restart hold, then the
+        re-acceleration limit; the result never above the law. Returns (the override %, why
+        when a step lowered it, else ""; whether the margin or the easing lowered it)."""
+        ddot_mps = max(self._separation_rate(now_ns, d_meas_m), -self._motion_bound_mps())
+        out, reason, eased = self._keep_margin(law, d_used_m)
+        out, reason, eased = self._ease(out, reason, eased, law, d_used_m, ddot_mps)
+        out, reason = self._restart_hold(out, reason, law, d_used_m, now_ns)
+        out, reason = self._limit_reacceleration(out, reason, now_ns)
+        return min(max(out, 0.0), law.percent, 100.0), reason, eased
+
+    def _keep_margin(self, law: _Law, d_used_m: float) -> tuple[float, str, bool]:
+        """``command_margin_m`` below the law's limit: the law then at the separation used less
+        the margin. Returns (the override, why, whether the margin lowered it)."""
+        margin = self.settings.command_margin_m
+        out = law.percent
         if margin > 0 and out > 0:
-            cap = law_then(d_used - margin)
+            cap = law.then(d_used_m - margin)
             if cap < out:
-                out, eased = cap, True
-                reason = f"keeping {margin * 1000:.0f} mm below the law's limit"
-        if ddot < 0 and math.isfinite(rate) and out > 0:
-            t_ease = 100.0 / rate
+                return cap, f"keeping {margin * 1000:.0f} mm below the law's limit", True
+        return out, "", False
+
+    def _ease(self, out: float, reason: str, eased: bool, law: _Law, d_used_m: float,
+              ddot_mps: float) -> tuple[float, str, bool]:
+        """Anticipated deceleration: where the measured separation shrinks at rate ddot, the
+        override stays below law(d + ddot (lead + tau) - margin) + rate tau, so that it never
+        has to fall faster than ``rate``; with a lead (the delay before a command acts) the
+        override path brings the robot near rest by the time the law calls for the stop. With
+        the protective stop (``protective_action: stop``) the law anticipated is the law once
+        the commands in flight have acted (``law.then``: without today's in-flight floor,
+        which is 0 below S_p at full speed), over a lead of the whole flight, so that no
+        command becomes a floor the separation will then be short of; the law itself, with
+        that floor, still bounds the command below. With the override as the protective
+        action the anticipation keeps the floor: its early 0 is what brings a 0.6 s-late
+        override to rest before the law's stop."""
+        lead_s, rate, margin = self._ease_lead_s, self._ease_rate, self.settings.command_margin_m
+        if ddot_mps < 0 and math.isfinite(rate) and out > 0:
+            t_ease_s = 100.0 / rate
             for k in self._ease_steps:
-                tau = t_ease * k
-                cap = law_then(d_used + ddot * (lead + tau) - margin) + rate * tau
+                tau_s = t_ease_s * k
+                cap = law.then(d_used_m + ddot_mps * (lead_s + tau_s) - margin) + rate * tau_s
                 if cap < out:
                     out = cap
                     eased = True
-                    reason = "easing to rest ahead of the stop" if lead > 0 else "easing down"
-        # restart hold after a stop or a fault (_fault sets holding too)
-        if law <= 0.0:
-            self.holding = True
-        if self.holding:
-            if law_at(d_used - s.restart_hysteresis_m) > 0.0:
-                if self.clear_since_ns == 0:
-                    self.clear_since_ns = now
-                held_s = (now - self.clear_since_ns) * 1e-9
-                if held_s >= s.restart_hold_s:
-                    self.holding = False
-                else:
-                    out = 0.0
-                    reason = f"restart hold {held_s:.2f} of {s.restart_hold_s:.2f} s"
-            else:
-                self.clear_since_ns = 0
-                out = 0.0
-        # re-acceleration limit
-        if math.isfinite(s.accel_percent_per_s) and out > self.out_percent:
-            dt = max(0.0, (now - self.out_ns) * 1e-9) if self.out_ns else 0.0
-            cap = self.out_percent + s.accel_percent_per_s * dt
-            if cap < out:
-                out = cap
-                reason = reason or "ramping up"
-        out = min(max(out, 0.0), law, 100.0)
-        self.started = True
-        self.last_valid_ns = now
-        if self.latched:
-            return self._fault(cmd, None, now)
-        # Only the law (or the hold after its stop) stops the robot at once; an override the
-        # easing brought to 0 goes out as run at 0 %, which the robot follows along its ramp.
-        stop_now = law <= 0.0 or self.holding or not eased
-        return self._emit(cmd, out, d_used, d_meas, reason, now, stop_now=stop_now)
+                    reason = "easing to rest ahead of the stop" if lead_s > 0 else "easing down"
+        return out, reason, eased
 
-    def _separation_rate(self, now: int, d: float) -> float:
+    def _restart_hold(self, out: float, reason: str, law: _Law, d_used_m: float, now_ns: int) -> tuple[float, str]:
+        """After a stop of the law or a fault (``_fault`` sets ``holding`` too) the override
+        stays 0 until the separation has stayed above the stop threshold plus
+        ``restart_hysteresis_m`` for ``restart_hold_s``."""
+        s = self.settings
+        if law.percent <= 0.0:
+            self.holding = True
+        if not self.holding:
+            return out, reason
+        if law.at(d_used_m - s.restart_hysteresis_m) > 0.0:
+            if self.clear_since_ns == 0:
+                self.clear_since_ns = now_ns
+            held_s = (now_ns - self.clear_since_ns) * 1e-9
+            if held_s >= s.restart_hold_s:
+                self.holding = False
+                return out, reason
+            return 0.0, f"restart hold {held_s:.2f} of {s.restart_hold_s:.2f} s"
+        self.clear_since_ns = 0
+        return 0.0, reason
+
+    def _limit_reacceleration(self, out: float, reason: str, now_ns: int) -> tuple[float, str]:
+        """The override rises no faster than ``accel_percent_per_s`` from the last one sent."""
+        s = self.settings
+        if math.isfinite(s.accel_percent_per_s) and out > self.out_percent:
+            dt_s = max(0.0, (now_ns - self.out_ns) * 1e-9) if self.out_ns else 0.0
+            cap = self.out_percent + s.accel_percent_per_s * dt_s
+            if cap < out:
+                return cap, reason or "ramping up"
+        return out, reason
+
+    def _separation_rate(self, now_ns: int, d_m: float) -> float:
         """Rate of change of the measured separation (m/s) over >= 20 ms, 0 if unknown."""
         h = self._d_hist
-        h.append((now, d))
-        while len(h) > 2 and now - h[1][0] >= 20_000_000:
+        h.append((now_ns, d_m))
+        while len(h) > 2 and now_ns - h[1][0] >= 20_000_000:
             h.popleft()
-        t0, d0 = h[0]
-        if now - t0 < 20_000_000:
+        t0_ns, d0_m = h[0]
+        if now_ns - t0_ns < 20_000_000:
             return 0.0
-        return (d - d0) / ((now - t0) * 1e-9)
+        return (d_m - d0_m) / ((now_ns - t0_ns) * 1e-9)
 
     # ------------------------------------------------------------------ outputs
     def _empty_cmd(self, trigger) -> pb.SpeedCommand:
         return pb.SpeedCommand(distance_m=math.nan, measured_distance_m=math.nan, protective_distance_m=math.nan,
                                law_override_percent=0.0, trigger=trigger)
 
-    def _emit(self, cmd, out: float, d_used: float, d_meas: float, why: str, now: int, *,
+    def _emit(self, cmd, out: float, d_used: float, d_meas: float, why: str, now_ns: int, *,
               stop_now: bool = True) -> pb.SpeedCommand:
         cmd.override_percent = out
         pred = f" (predicted {d_used * 1000:.0f} mm)" if d_used != d_meas else ""
@@ -761,23 +849,23 @@ class Governor:
             cmd.mode = RUN
             self._set("RUN", f"{sep_txt}: full speed")
         self.fault = ""
-        self._record(cmd.override_percent, now)
+        self._record(cmd.override_percent, now_ns)
         cmd.state, cmd.reason = self.state, self.reason
         return cmd
 
-    def _init_stop(self, cmd, reason: str, now: int = 0) -> pb.SpeedCommand:
+    def _init_stop(self, cmd, reason: str, now_ns: int = 0) -> pb.SpeedCommand:
         cmd.override_percent = 0.0
-        if now:
-            self._speed_cmds.add(now, 0.0)    # a stop is a command too: the speed is judged from it
+        if now_ns:
+            self._speed_cmds.add(now_ns, 0.0)    # a stop is a command too: the speed is judged from it
         cmd.mode = STOP
         self._set("INIT", reason)
         cmd.state, cmd.reason = self.state, reason
         return cmd
 
-    def _fault(self, cmd: pb.SpeedCommand, fault: Fault | None, now: int) -> pb.SpeedCommand:
+    def _fault(self, cmd: pb.SpeedCommand, fault: Fault | None, now_ns: int) -> pb.SpeedCommand:
         """Stop with state FAULT. ``fault`` None: only the latched fault (inputs are fine)."""
         if fault is not None:
-            self.last_fault_ns = now
+            self.last_fault_ns = now_ns
             self.counters[f"fault_{fault.fault_class}"] = self.counters.get(f"fault_{fault.fault_class}", 0) + 1
             if not self.latched:
                 self.fault = fault.fault_class
@@ -796,16 +884,16 @@ class Governor:
         self.holding = True
         self.clear_since_ns = 0
         self._set("FAULT", reason)
-        self._record(0.0, now)
+        self._record(0.0, now_ns)
         cmd.state, cmd.reason = self.state, reason
         return cmd
 
-    def _record(self, override: float, now: int) -> None:
+    def _record(self, override: float, now_ns: int) -> None:
         self.out_percent = override
-        self.out_ns = now
-        self._inflight.add(now, override / 100.0)
-        self._commanded.append((now, override))
-        self._speed_cmds.add(now, override)
+        self.out_ns = now_ns
+        self._inflight.add(now_ns, override / 100.0)
+        self._commanded.append((now_ns, override))
+        self._speed_cmds.add(now_ns, override)
         if len(self._commanded) > 4096:
             self._commanded.popleft()
 

@@ -64,111 +64,139 @@ def reset_reply(outcome: ResetOutcome, stamper: Stamper) -> pb.ResetReply:
 def run(bus, settings: GovernorSettings) -> None:
     gov = build_governor(settings)
     with ServiceRuntime("governor", bus, settings) as rt:
-        pub = rt.publisher("speed_cmd")
-        inbox = rt.inbox()
+        GovernorLoop(rt, gov, settings).serve()
+
+
+class GovernorLoop:
+    """The governor on the bus: its inputs decided in order, a stop on the timer when an input
+    is missing or stale, operator resets answered, the commands sealed and published.
+
+    ``step`` runs under one lock: in the Zenoh callback thread when a sample arrives
+    (``Inbox.run_inline``), or in ``serve``'s loop on its timer; it alone touches the governor."""
+
+    def __init__(self, rt: ServiceRuntime, gov: Governor, settings: GovernorSettings):
+        self.rt, self.gov, self.settings = rt, gov, settings
+        self.pub = rt.publisher("speed_cmd")
+        self.inbox = inbox = rt.inbox()
         inbox.subscribe(rt.session, rt.key("separation"), "separation")
-        inputs = []
+        self.inputs: list[str] = []      # stored inputs first, then the decision
         if settings.needs_robot_state:
             inbox.subscribe(rt.session, rt.key("robot_state"), "robot_state")
-            inputs.append("robot_state")
+            self.inputs.append("robot_state")
         if settings.needs_human:
             inbox.subscribe(rt.session, rt.key("human"), "human")
-            inputs.append("human")
+            self.inputs.append("human")
         inbox.subscribe(rt.session, rt.key("controller_status"), "controller_status")
-        inputs.append("controller_status")
-        inputs.append("separation")          # stored inputs first, then the decision
-
-        resets: queue.SimpleQueue = queue.SimpleQueue()
-        reset_key = rt.key("governor/reset")
-        reset_encoding = encoding_for(pb.ResetReply)
+        self.inputs.append("controller_status")
+        self.inputs.append("separation")
+        self.resets: queue.SimpleQueue = queue.SimpleQueue()
+        self.reset_key = rt.key("governor/reset")
+        self.reset_encoding = encoding_for(pb.ResetReply)
         # The callback only queues the query; the loop (which owns the governor) answers it.
-        queryable = rt.session.declare_queryable(reset_key, resets.put)
-        reply_stamper = Stamper("governor")
-        stamper = Stamper("governor")
-        last_pub_ns = 0
+        self.queryable = rt.session.declare_queryable(self.reset_key, self.resets.put)
+        self.reply_stamper = Stamper("governor")
+        self.stamper = Stamper("governor")
+        self.last_pub_ns = 0
         rt.set_state(gov.state, gov.health_reason)
-        expiry = InputExpiry()
+        self.expiry = InputExpiry()
 
-        def step(ready: list[str]) -> None:
-            """One pass: decide on what is new (or on the timer: stop when an input is missing
-            or stale), answer reset queries, publish. Runs under ``lock``: in the Zenoh
-            callback thread when a sample arrives, or in the loop below on its timer."""
-            nonlocal last_pub_ns
-            expiry_ns = gov.next_expiry_ns()
-            now = now_ns()
-            cmds = []
-            for name in inputs:
-                if name not in ready:
-                    continue
-                rec = inbox.take(name)
-                if rec is None:
-                    continue
-                # An input taken now may have arrived after ``now`` was read (a slow first
-                # cycle): judge it at its own arrival or later, never before its stamp.
-                now = max(now, rec.receive_ns)
-                try:
-                    msg = decode_received(name, rec)
-                except MessageError as exc:
-                    rt.error(f"malformed_{name.replace('/', '_')}", str(exc))
-                    cmds.append((gov.on_malformed(name, str(exc), now), rec.receive_ns, ()))
-                    continue
-                if name == "robot_state":
-                    cmd = gov.on_robot_state(msg, now)
-                    upstream = msg.trace
-                elif name == "human":
-                    cmd = gov.on_human(msg, now)
-                    upstream = msg.trace
-                elif name == "controller_status":
-                    cmd = gov.on_controller_status(msg, now)
-                    upstream = ()
-                else:
-                    cmd = gov.on_separation(msg, now)
-                    upstream = msg.trace
-                if cmd is not None:
-                    cmds.append((cmd, rec.receive_ns, upstream))
-            expired = expiry.due(expiry_ns, now)
-            if not cmds and (expired or (now - last_pub_ns) * 1e-9 >= settings.period_s * 0.9):
-                if expired:
-                    expiry.handled(expiry_ns)
-                cmd = gov.on_timer(now)
-                if cmd is not None:
-                    cmds.append((cmd, now, ()))
-            while True:
-                try:
-                    query = resets.get_nowait()
-                except queue.Empty:
-                    break
-                outcome = gov.request_reset(now_ns())
-                rt.log.info("operator reset %s: %s", "accepted" if outcome.accepted else "refused", outcome.reason)
-                rt.count("resets_accepted" if outcome.accepted else "resets_refused")
-                try:
-                    query.reply(reset_key, reset_reply(outcome, reply_stamper).SerializeToString(),
-                                encoding=reset_encoding)
-                except Exception as exc:   # the querier went away
-                    rt.error("reset_reply_failed", f"governor/reset: {exc}")
-                del query
-            for cmd, receive_ns, upstream in cmds:
-                add_trace(cmd, "governor", receive_ns, upstream=upstream)
-                stamper.stamp(cmd)
-                seal_speed_command(cmd)
-                pub.put(cmd)
-                last_pub_ns = now
-                rt.count("commands")
-                if cmd.mode == pb.SpeedCommand.STOP:
-                    rt.count("stop_commands")
-            for k, v in gov.counters.items():
-                rt.counters[k] = v
-            rt.set_state(gov.state, gov.health_reason)
-
+    def serve(self) -> None:
+        """Until the service stops: a step on every input (inline) and on the timer, which
+        wakes at the period or when the newest input goes over its age limit, if sooner."""
+        rt, gov, inbox = self.rt, self.gov, self.inbox
         lock = threading.Lock()
-        inbox.run_inline(step, lock, rt.fail)
+        inbox.run_inline(self.step, lock, rt.fail)
         try:
             while rt.running:
-                ready = inbox.wait(expiry.wait_s(settings.period_s, gov.next_expiry_ns(), now_ns()))
+                ready = inbox.wait(self.expiry.wait_s(self.settings.period_s, gov.next_expiry_ns(), now_ns()))
                 with lock:
-                    step(ready)
+                    self.step(ready)
         finally:
-            queryable.undeclare()
+            self.queryable.undeclare()
+
+    def step(self, ready: list[str]) -> None:
+        """One pass: decide on what is new (or on the timer: stop when an input is missing
+        or stale), answer reset queries, publish."""
+        expiry_ns = self.gov.next_expiry_ns()
+        cmds, t_ns = self._decide_inputs(ready, now_ns())
+        expired = self.expiry.due(expiry_ns, t_ns)
+        if not cmds and (expired or (t_ns - self.last_pub_ns) * 1e-9 >= self.settings.period_s * 0.9):
+            if expired:
+                self.expiry.handled(expiry_ns)
+            cmd = self.gov.on_timer(t_ns)
+            if cmd is not None:
+                cmds.append((cmd, t_ns, ()))
+        self._answer_resets()
+        self._publish(cmds, t_ns)
+
+    def _decide_inputs(self, ready: list[str], t_ns: int) -> tuple[list, int]:
+        """The governor's answer to each new input, in ``inputs`` order: (the commands, each
+        with its input's receive time and upstream trace; the decision time, ns)."""
+        gov, cmds = self.gov, []
+        for name in self.inputs:
+            if name not in ready:
+                continue
+            rec = self.inbox.take(name)
+            if rec is None:
+                continue
+            # An input taken now may have arrived after ``t_ns`` was read (a slow first
+            # cycle): judge it at its own arrival or later, never before its stamp.
+            t_ns = max(t_ns, rec.receive_ns)
+            try:
+                msg = decode_received(name, rec)
+            except MessageError as exc:
+                self.rt.error(f"malformed_{name.replace('/', '_')}", str(exc))
+                cmds.append((gov.on_malformed(name, str(exc), t_ns), rec.receive_ns, ()))
+                continue
+            if name == "robot_state":
+                cmd = gov.on_robot_state(msg, t_ns)
+                upstream = msg.trace
+            elif name == "human":
+                cmd = gov.on_human(msg, t_ns)
+                upstream = msg.trace
+            elif name == "controller_status":
+                cmd = gov.on_controller_status(msg, t_ns)
+                upstream = ()
+            else:
+                cmd = gov.on_separation(msg, t_ns)
+                upstream = msg.trace
+            if cmd is not None:
+                cmds.append((cmd, rec.receive_ns, upstream))
+        return cmds, t_ns
+
+    def _answer_resets(self) -> None:
+        """Answer every queued ``governor/reset`` query with the governor's outcome."""
+        rt = self.rt
+        while True:
+            try:
+                query = self.resets.get_nowait()
+            except queue.Empty:
+                break
+            outcome = self.gov.request_reset(now_ns())
+            rt.log.info("operator reset %s: %s", "accepted" if outcome.accepted else "refused", outcome.reason)
+            rt.count("resets_accepted" if outcome.accepted else "resets_refused")
+            try:
+                query.reply(self.reset_key, reset_reply(outcome, self.reply_stamper).SerializeToString(),
+                            encoding=self.reset_encoding)
+            except Exception as exc:   # the querier went away
+                rt.error("reset_reply_failed", f"governor/reset: {exc}")
+            del query                  # Zenoh finishes a query when it is dropped: now, not at the next one
+
+    def _publish(self, cmds: list, t_ns: int) -> None:
+        """Trace, stamp, seal and publish each command; then counters and state to health."""
+        rt, gov = self.rt, self.gov
+        for cmd, receive_ns, upstream in cmds:
+            add_trace(cmd, "governor", receive_ns, upstream=upstream)
+            self.stamper.stamp(cmd)
+            seal_speed_command(cmd)
+            self.pub.put(cmd)
+            self.last_pub_ns = t_ns
+            rt.count("commands")
+            if cmd.mode == pb.SpeedCommand.STOP:
+                rt.count("stop_commands")
+        for k, v in gov.counters.items():
+            rt.counters[k] = v
+        rt.set_state(gov.state, gov.health_reason)
 
 
 def main(argv=None) -> int:
