@@ -50,3 +50,23 @@ def test_loss_detected_once_but_local_ring_drops_are_not_loss():
     # a drop counted before its successor is taken does not raise a false loss later
     gate.accept(rx(cs[8]), now=now, dropped_total=2)
     gate.accept(rx(cs[9]), now=now, dropped_total=2)
+
+
+def test_the_clock_tolerance_is_a_setting_of_todays_value():
+    """``command_clock_tolerance_s`` (default 20 ms, the gate's own default) refuses a command
+    stamped further ahead; the gateway passes it to its gate."""
+    import inspect
+
+    from cellguard.runtime.config import ConfigError
+    from cellguard_abb_gateway.main import GatewaySettings
+
+    default = inspect.signature(CommandGate).parameters["clock_tolerance_s"].default
+    assert GatewaySettings().command_clock_tolerance_s == default == 0.02
+    with pytest.raises(ConfigError, match="command_clock_tolerance_s"):
+        GatewaySettings(command_clock_tolerance_s=0.0)
+    c = commands(1)[0]
+    gate = CommandGate("governor", clock_tolerance_s=0.1)
+    gate.accept(rx(c), now=c.header.stamp_ns - 80 * MS)      # 80 ms ahead: within 100 ms
+    gate = CommandGate("governor", clock_tolerance_s=GatewaySettings().command_clock_tolerance_s)
+    with pytest.raises(MessageError, match="future"):
+        gate.accept(rx(c), now=c.header.stamp_ns - 80 * MS)

@@ -14,7 +14,8 @@ Outputs: ``joints/raw`` (cellguard.v1.JointSample), ``controller_status``
 (cellguard.v1.ControllerStatus), ``actuation`` (cellguard.v1.Actuation), ``health/abb-gateway``.
 Failure behaviour: a command that is malformed, fails its CRC-32, comes from another source
 than ``governor_source_id``, repeats or goes back in sequence, follows a sequence gap (a lost
-command), or is older than ``command_max_delay_s`` by its stamp is refused (logged, counted)
+command), is older than ``command_max_delay_s`` by its stamp, or is stamped more than
+``command_clock_tolerance_s`` in the future is refused (logged, counted)
 and the frame written is stop. A controller frame with an impossible length drops the
 connection (the controller stops on the closed socket) and reconnects with backoff; a lost
 connection is re-established with backoff; the controller itself stops when no valid frame
@@ -56,6 +57,7 @@ class GatewaySettings:
     heartbeat_period_s: float = wire.SPEED_HEARTBEAT_PERIOD_MS / 1000   # the last command repeated at least this often, s
     command_stale_s: float = 0.05         # no valid command for this long: stop (mode 1, 0 %) is written, s
     command_max_delay_s: float = 0.05     # a command older than this (by its stamp) is refused: delayed
+    command_clock_tolerance_s: float = 0.02   # a command stamped further ahead than this is refused: clocks disagree, s
     valid_for_ms: int = wire.DEFAULT_VALID_FOR_MS   # each speed frame's validity at the controller: it stops when none newer came, ms
     governor_source_id: str = "governor"  # commands from any other source are refused
     backoff_initial_s: float = 0.05       # first reconnect delay after a lost connection, s (doubling)
@@ -87,6 +89,8 @@ class GatewaySettings:
             raise ConfigError(f"command_stale_s {self.command_stale_s}: must be within [heartbeat_period_s, 1] s")
         if not 0 < self.command_max_delay_s <= 1.0:
             raise ConfigError(f"command_max_delay_s {self.command_max_delay_s}: must be within (0, 1] s")
+        if not 0 < self.command_clock_tolerance_s <= 1.0:
+            raise ConfigError(f"command_clock_tolerance_s {self.command_clock_tolerance_s}: must be within (0, 1] s")
         if not wire.VALID_FOR_MIN_MS <= self.valid_for_ms <= wire.VALID_FOR_MAX_MS:
             raise ConfigError(f"valid_for_ms {self.valid_for_ms}: must be within "
                               f"{wire.VALID_FOR_MIN_MS}..{wire.VALID_FOR_MAX_MS}")
@@ -198,122 +202,6 @@ def controller_status_message(f: "wire.ControllerStatusFrame", receive_ns: int) 
         controller_seq=f.seq & 0xFFFFFFFF, received_ns=receive_ns)
 
 
-def watch_joints_only(rt, link, settings: GatewaySettings, last_frame_mono) -> None:
-    """abb_driver mode: publish joints, write nothing (no speed path), watch for staleness."""
-    rt.log.warning("protocol abb_driver: joints-only source; NO speed commands reach this robot")
-    # abb_driver streams every 100 ms: never watch for less than its derived age limit.
-    watch = JointsWatch(max(settings.joints_stale_s, joint_sources.ABB_DRIVER.age_limit_s))
-    while rt.running:
-        rt.sleep(0.01)
-        watch.check(rt, link.connected, last_frame_mono[0])
-        if link.connected:
-            rt.set_state("JOINTS-ONLY", "abb_driver state server: joints only, speed not governed")
-
-
-def run(bus, settings: GatewaySettings) -> None:
-    host, port = parse_controller_url(settings.controller)
-    with ServiceRuntime("abb-gateway", bus, settings) as rt:
-        joints_pub = rt.publisher("joints/raw")
-        status_pub = rt.publisher("controller_status")
-        status_stamper = Stamper("abb-gateway")
-        actuation_pub = rt.publisher("actuation")
-        joint_stamper = Stamper("abb-gateway")
-        actuation_stamper = Stamper("abb-gateway")
-        last_controller_seq = [None]
-        last_frame_mono = [0.0]   # when the newest joint frame arrived (reader thread writes it)
-        # abb_driver's state server sends sequence_id 0 in every frame: the gateway numbers the
-        # frames itself, in arrival order, across reconnects (TCP neither repeats nor reorders
-        # within a connection, so this is the order the controller sent them).
-        own_seq = OwnSequence() if settings.protocol == "abb_driver" else None
-
-        def publish_joints(positions_rad, seq, receive_ns):
-            msg = pb.JointSample(positions_rad=positions_rad, controller_seq=seq & 0xFFFFFFFF,
-                                 received_ns=receive_ns)
-            joint_stamper.stamp(msg, receive_ns)
-            joints_pub.put(msg)
-            rt.count("joint_frames")
-            last_frame_mono[0] = time.monotonic()
-
-        def on_frames(frames, receive_ns):
-            for f in frames:
-                if isinstance(f, wire.ControllerStatusFrame):
-                    status = controller_status_message(f, receive_ns)
-                    status_stamper.stamp(status, receive_ns)
-                    status_pub.put(status)
-                    rt.count("controller_status_frames")
-                    continue
-                if not isinstance(f, wire.JointPositionFrame):
-                    continue
-                if egm is not None:           # joints come from EGM; the link's are not used
-                    rt.count("link_joint_frames_unused")
-                    continue
-                if own_seq is not None:
-                    seq = own_seq.next()
-                else:
-                    prev = last_controller_seq[0]
-                    if prev is not None and f.seq != wire.next_sequence(prev):    # wraps to 0 after INT32_MAX
-                        rt.count("joint_seq_gaps")
-                    last_controller_seq[0] = seq = f.seq
-                publish_joints(f.joints_rad, seq, receive_ns)
-
-        egm = None
-        if settings.joints_source == "egm":
-            def on_egm(fb, receive_ns):
-                publish_joints(fb.joints_rad, fb.seqno % wire.SEQ_MODULUS, receive_ns)   # uint32 -> the 2^31 rule
-
-            def on_egm_error(kind, message):
-                rt.error(kind, message)
-
-            listen_host, listen_port = parse_udp_url(settings.egm_listen)
-            egm = EgmReceiver(listen_host, listen_port, controller_host=host, n_joints=wire.N_ROBOT_JOINTS,
-                              on_feedback=on_egm, on_error=on_egm_error)
-            rt.log.info("joints from EGM datagrams on udp://%s:%d (feedback only)", listen_host, egm.port)
-
-        def on_state(state, reason):
-            if state == "CONNECTED":
-                last_controller_seq[0] = None
-                last_frame_mono[0] = time.monotonic()
-            if state == "DISCONNECTED":
-                rt.count("disconnects")
-            rt.set_state(state, reason)
-
-        def on_parser_error(kind, message):
-            rt.error(f"controller_{kind}", f"controller tcp://{host}:{port}: {message}")
-
-        link = ControllerLink(host, port, on_frames=on_frames, on_state=on_state, on_parser_error=on_parser_error,
-                              backoff_initial_s=settings.backoff_initial_s, backoff_max_s=settings.backoff_max_s)
-        link.start()
-        if egm is not None:
-            egm.start()
-        if settings.protocol == "abb_driver":
-            try:
-                watch_joints_only(rt, link, settings, last_frame_mono)
-            finally:
-                link.close()
-            return
-        gate = CommandGate(settings.governor_source_id, max_delay_s=settings.command_max_delay_s,
-                           restart_quiet_s=settings.command_stale_s)
-        writer = SpeedWriter(rt, link, gate, settings)
-        subscriber = rt.session.declare_subscriber(rt.key("speed_cmd"), writer.on_sample)
-        joints_watch = JointsWatch(settings.joints_stale_s)
-        try:
-            while rt.running:
-                writer.publish_records(actuation_pub, actuation_stamper, writer.heartbeat_due_in_s())
-                joints_watch.check(rt, link.connected, last_frame_mono[0])
-                writer.heartbeat()
-        finally:
-            try:
-                subscriber.undeclare()
-            except Exception:  # session already closed
-                pass
-            # Leave the robot stopped on the way out (the controller would stop anyway
-            # once valid_for_ms passes without a frame).
-            writer.stop_for_exit()
-            link.close()
-            if egm is not None:
-                egm.close()
-
-
 class SpeedWriter:
     """The speed path. Each governor command is checked and written from the Zenoh callback
     thread itself (no hand-off to another thread: that wake-up was most of the gateway's
@@ -422,6 +310,137 @@ class SpeedWriter:
         self._records.append(act)
         self._records_wake.set()
         self.rt.count("frames_written")
+
+
+class ControllerInput:
+    """What comes from the controller, to the bus: joint frames on ``joints/raw`` (from the
+    link, or with ``joints_source egm`` from EGM datagrams), status frames on
+    ``controller_status``; the link's state and parser errors to health. Called from the
+    link's reader thread (and the EGM receiver's); keeps when the newest joint frame arrived,
+    for the stale-joints watch of the service loop."""
+
+    def __init__(self, rt, settings: GatewaySettings, host: str, port: int):
+        self.rt, self.host, self.port = rt, host, port
+        self.joints_pub = rt.publisher("joints/raw")
+        self.status_pub = rt.publisher("controller_status")
+        self.status_stamper = Stamper("abb-gateway")
+        self.joint_stamper = Stamper("abb-gateway")
+        self.last_controller_seq: int | None = None
+        self.last_frame_mono = 0.0     # when the newest joint frame arrived (reader thread writes it)
+        # abb_driver's state server sends sequence_id 0 in every frame: the gateway numbers the
+        # frames itself, in arrival order, across reconnects (TCP neither repeats nor reorders
+        # within a connection, so this is the order the controller sent them).
+        self.own_seq = OwnSequence() if settings.protocol == "abb_driver" else None
+        self.egm: EgmReceiver | None = None   # set when joints come from EGM
+
+    def publish_joints(self, positions_rad, seq: int, receive_ns: int) -> None:
+        msg = pb.JointSample(positions_rad=positions_rad, controller_seq=seq & 0xFFFFFFFF,
+                             received_ns=receive_ns)
+        self.joint_stamper.stamp(msg, receive_ns)
+        self.joints_pub.put(msg)
+        self.rt.count("joint_frames")
+        self.last_frame_mono = time.monotonic()
+
+    def on_frames(self, frames, receive_ns: int) -> None:
+        rt = self.rt
+        for f in frames:
+            if isinstance(f, wire.ControllerStatusFrame):
+                status = controller_status_message(f, receive_ns)
+                self.status_stamper.stamp(status, receive_ns)
+                self.status_pub.put(status)
+                rt.count("controller_status_frames")
+                continue
+            if not isinstance(f, wire.JointPositionFrame):
+                continue
+            if self.egm is not None:      # joints come from EGM; the link's are not used
+                rt.count("link_joint_frames_unused")
+                continue
+            if self.own_seq is not None:
+                seq = self.own_seq.next()
+            else:
+                prev = self.last_controller_seq
+                if prev is not None and f.seq != wire.next_sequence(prev):    # wraps to 0 after INT32_MAX
+                    rt.count("joint_seq_gaps")
+                self.last_controller_seq = seq = f.seq
+            self.publish_joints(f.joints_rad, seq, receive_ns)
+
+    def on_egm(self, fb, receive_ns: int) -> None:
+        self.publish_joints(fb.joints_rad, fb.seqno % wire.SEQ_MODULUS, receive_ns)   # uint32 -> the 2^31 rule
+
+    def on_egm_error(self, kind: str, message: str) -> None:
+        self.rt.error(kind, message)
+
+    def on_state(self, state: str, reason: str) -> None:
+        if state == "CONNECTED":
+            self.last_controller_seq = None
+            self.last_frame_mono = time.monotonic()
+        if state == "DISCONNECTED":
+            self.rt.count("disconnects")
+        self.rt.set_state(state, reason)
+
+    def on_parser_error(self, kind: str, message: str) -> None:
+        self.rt.error(f"controller_{kind}", f"controller tcp://{self.host}:{self.port}: {message}")
+
+
+def watch_joints_only(rt, link, settings: GatewaySettings, frames: ControllerInput) -> None:
+    """abb_driver mode: publish joints, write nothing (no speed path), watch for staleness."""
+    rt.log.warning("protocol abb_driver: joints-only source; NO speed commands reach this robot")
+    # abb_driver streams every 100 ms: never watch for less than its derived age limit.
+    watch = JointsWatch(max(settings.joints_stale_s, joint_sources.ABB_DRIVER.age_limit_s))
+    while rt.running:
+        rt.sleep(0.01)
+        watch.check(rt, link.connected, frames.last_frame_mono)
+        if link.connected:
+            rt.set_state("JOINTS-ONLY", "abb_driver state server: joints only, speed not governed")
+
+
+def run(bus, settings: GatewaySettings) -> None:
+    host, port = parse_controller_url(settings.controller)
+    with ServiceRuntime("abb-gateway", bus, settings) as rt:
+        frames = ControllerInput(rt, settings, host, port)
+        actuation_pub = rt.publisher("actuation")
+        actuation_stamper = Stamper("abb-gateway")
+        egm = None
+        if settings.joints_source == "egm":
+            listen_host, listen_port = parse_udp_url(settings.egm_listen)
+            egm = frames.egm = EgmReceiver(listen_host, listen_port, controller_host=host,
+                                           n_joints=wire.N_ROBOT_JOINTS, on_feedback=frames.on_egm,
+                                           on_error=frames.on_egm_error)
+            rt.log.info("joints from EGM datagrams on udp://%s:%d (feedback only)", listen_host, egm.port)
+        link = ControllerLink(host, port, on_frames=frames.on_frames, on_state=frames.on_state,
+                              on_parser_error=frames.on_parser_error,
+                              backoff_initial_s=settings.backoff_initial_s, backoff_max_s=settings.backoff_max_s)
+        link.start()
+        if egm is not None:
+            egm.start()
+        if settings.protocol == "abb_driver":
+            try:
+                watch_joints_only(rt, link, settings, frames)
+            finally:
+                link.close()
+            return
+        gate = CommandGate(settings.governor_source_id, max_delay_s=settings.command_max_delay_s,
+                           clock_tolerance_s=settings.command_clock_tolerance_s,
+                           restart_quiet_s=settings.command_stale_s)
+        writer = SpeedWriter(rt, link, gate, settings)
+        subscriber = rt.session.declare_subscriber(rt.key("speed_cmd"), writer.on_sample)
+        joints_watch = JointsWatch(settings.joints_stale_s)
+        try:
+            while rt.running:
+                writer.publish_records(actuation_pub, actuation_stamper, writer.heartbeat_due_in_s())
+                joints_watch.check(rt, link.connected, frames.last_frame_mono)
+                writer.heartbeat()
+        finally:
+            try:
+                subscriber.undeclare()
+            except Exception:  # session already closed
+                pass
+            # Leave the robot stopped on the way out (the controller would stop anyway
+            # once valid_for_ms passes without a frame).
+            writer.stop_for_exit()
+            link.close()
+            if egm is not None:
+                egm.close()
 
 
 def main(argv=None) -> int:
