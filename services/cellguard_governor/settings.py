@@ -24,39 +24,39 @@ class GovernorSettings:
     d_stop_m: float = 0.06            # lasota: at or below this separation the override is 0, m
     d_slow_m: float = 0.15            # lasota: from this separation on the override is 100 %, m
     gamma: float = 1.0                # lasota: the law's exponent (1: linear between d_stop and d_slow)
-    beta: float = math.nan            # NaN: the continuous beta (d_slow - d_stop)^-gamma
+    beta: float = math.nan            # lasota: the law's scale, 1/m^gamma; NaN: the continuous beta (d_slow - d_stop)^-gamma
     allow_discontinuous: bool = False  # lasota: accept a beta that makes alpha(d) jump at d_slow
     # ---- which law
-    law: str = "lasota"               # lasota | iso15066
+    law: str = "lasota"               # lasota (the paper's law of the separation) | iso15066 (speed from S_p, ISO/TS 15066 speed and separation monitoring)
     # ---- reaction budget (T_r = sensing + transport + compute + controller reaction)
-    controller_reaction_s: float = 0.5   # IRB-120: 300-500 ms from a speed change to the robot acting on it
-    transport_latency_s: float = 0.05    # governor -> gateway -> controller (the gateway refuses older commands)
-    compute_latency_s: float = 0.005     # distance + governor computation
+    controller_reaction_s: float = 0.5   # part of T_r: from a speed change at the controller to the robot acting on it (IRB-120: 300-500 ms), s
+    transport_latency_s: float = 0.05    # part of T_r: governor -> gateway -> controller (the gateway refuses older commands), s
+    compute_latency_s: float = 0.005     # part of T_r: distance + governor computation, s
     # ---- the protective action: which reaction S_p (and the look-ahead horizon) is charged for
     protective_action: str = "override"  # override: a speed change's (controller_reaction_s) | stop: the protective stop's (stop_reaction_s), the override then only slows the robot
     stop_reaction_s: float = 0.1         # protective_action stop: from the stop command at the controller until the robot brakes (StopMove), s
     # ---- the robot (per robot: stopping from full programmed speed)
     stop_time_s: float = 0.4          # T_s: the robot's stopping time from full programmed speed, s
     stop_distance_m: float = 0.25     # S_s: the robot's stopping distance from full programmed speed, m
-    robot_speed_full_mps: float = 1.5    # fastest robot point at 100 % override
+    robot_speed_full_mps: float = 1.5    # v_r at 100 % override: the program's fastest robot point (measure it: cellguard safety-report --recording), m/s
     # ---- ISO/TS 15066 terms
-    intrusion_m: float = 0.01            # C
-    human_uncertainty_m: float = 0.02    # Z_d
-    robot_uncertainty_m: float = 0.01    # Z_r
-    human_speed: str = "iso13855"        # iso13855 | measured | fixed
-    human_speed_mps: float = 1.6         # fixed: v_h
-    human_speed_min_mps: float = 0.3     # measured: the smallest v_h used (noise, latency)
-    human_speed_window_s: float = 0.02   # finite-difference window of the measured human speed
+    intrusion_m: float = 0.01            # C in S_p: how far a body part can reach past where it is sensed (ISO 13855 intrusion distance), m
+    human_uncertainty_m: float = 0.02    # Z_d in S_p: the person's position uncertainty (tracking), m
+    robot_uncertainty_m: float = 0.01    # Z_r in S_p: the robot's position uncertainty (model, joint measurement), m
+    human_speed: str = "iso13855"        # v_h in S_p: iso13855 (2.0 m/s; 1.6 m/s where S_p so computed exceeds 0.5 m) | measured (from the pose stream) | fixed (human_speed_mps)
+    human_speed_mps: float = 1.6         # human_speed fixed: v_h, m/s
+    human_speed_min_mps: float = 0.3     # human_speed measured: the smallest v_h used (noise, latency), m/s
+    human_speed_window_s: float = 0.02   # human_speed measured: its finite-difference window, s
     # ---- look-ahead
     lookahead: bool = False           # judge the predicted minimum separation over the reaction horizon
     lookahead_method: str = "geometric"  # geometric (distance queries) | bound (d - (v_h + v_r,max) H)
-    lookahead_horizon_s: float = math.nan  # NaN: T_r (iso15066) or T_r + T_s (lasota)
+    lookahead_horizon_s: float = math.nan  # look-ahead horizon, s; NaN: T_r (iso15066) or T_r + T_s (lasota)
     lookahead_steps: int = 4          # look-ahead: robot poses evaluated over the horizon
     human_prediction: str = "grow"       # grow (radius += v_h tau) | extrapolate (measured velocity)
     # ---- comfort (never above the law)
-    accel_percent_per_s: float = 400.0   # re-acceleration limit (inf: none)
-    decel_percent_per_s: float = 400.0   # anticipated deceleration rate when the separation shrinks (inf: none)
-    ease_lead_s: float = math.nan        # easing to rest ahead of the stop; NaN: the command's own delay (below)
+    accel_percent_per_s: float = 400.0   # re-acceleration limit, %/s (inf: none)
+    decel_percent_per_s: float = 400.0   # anticipated deceleration rate when the separation shrinks, %/s (inf: none)
+    ease_lead_s: float = math.nan        # easing to rest ahead of the stop, s; NaN: the command's own delay
     command_margin_m: float = 0.0        # the override commanded keeps the law's limit this far below the separation (a command at the limit bounds the robot's speed in S_p until it has acted, so a dip of noise would stop), m
     restart_hysteresis_m: float = 0.02  # after a stop, restart only this much beyond the stop distance, m
     restart_hold_s: float = 0.5       # after a stop, the separation must stay clear this long before restarting, s
@@ -64,20 +64,20 @@ class GovernorSettings:
     separation_age_limit_s: float = 0.05  # no separation for this long: fault missing, stop, s
     robot_age_limit_s: float = 0.05   # a robot state older than this: fault stale, stop, s
     human_age_limit_s: float = 0.05   # a human pose older than this (look-ahead inputs): fault stale, stop, s
-    clock_tolerance_s: float = 0.02      # a stamp further in the future: clocks disagree (fault "clock")
-    consistency_tolerance_m: float = 0.05  # two sources of the same quantity disagree beyond this (+ motion)
+    clock_tolerance_s: float = 0.02      # a stamp further in the future: clocks disagree (fault "clock"), s
+    consistency_tolerance_m: float = 0.05  # two sources of the same quantity disagree beyond this (+ motion): fault, m
     latch_faults: tuple[str, ...] = DEFAULT_LATCHED  # fault classes that hold the stop until an operator reset
     # ---- the override the controller applied (its controller_status frames)
     require_controller_status: bool = False  # true: no status (or a stale one) is a fault
-    controller_status_age_limit_s: float = 0.2  # status every 40 ms: five missed
-    override_tolerance_percent: float = 2.0     # applied vs commanded within controller_reaction_s
+    controller_status_age_limit_s: float = 0.2  # require_controller_status: a status older than this is a fault (status every 40 ms: five missed), s
+    override_tolerance_percent: float = 2.0     # the override the controller applied may differ from the commanded one by this once controller_reaction_s has passed, %
     # ---- speed supervision from the joints (where the governor has the robot model)
     speed_supervision: bool = True       # the robot's fastest point (joints) must not outrun the commanded override
     speed_tolerance_mps: float = 0.2     # m/s above robot_speed_full_mps x override / 100 before a fault
     speed_window_s: float = 0.1          # s: speed = joint displacement over at least this (joint stamps)
     speed_confirm_s: float = 0.05        # s: a violation counts once every check over this long agrees
     speed_grace_s: float = math.nan      # s an older override may still act; NaN: transport + reaction + stop time
-    reset_quiet_s: float = 0.2           # a reset needs this long without the fault
+    reset_quiet_s: float = 0.2           # an operator reset needs this long without the fault, s
     period_s: float = 0.01            # the timer: stale inputs and latched faults checked this often, s
     urdf: str = ""                       # robot model for look-ahead and robot speed (default models/irb120)
 
