@@ -11,6 +11,7 @@ from cellguard.core.robot_model import load_robot_model
 from cellguard.telemetry.recording import McapBusWriter
 from cellguard.v1 import messages_pb2 as pb
 from cellguard.tools.cli import main as cli_main
+from cellguard.tools.program_speed import measure_program_speed
 from cellguard.tools.safety_report import compute, write_report
 from cellguard_emulator.trajectory import PickPlaceTrajectory
 from cellguard_governor.settings import GovernorSettings
@@ -71,12 +72,17 @@ def test_cli_with_config_file(tmp_path, capsys):
     assert math.isfinite(data["S_p_at_rest_m"])
 
 
-def _program_recording(path, *, applied_percent: float, settle_after_s: float = 0.5):
+def _program_recording(path, *, applied_percent: float, settle_after_s: float = 0.5, late_ms: float = 0.0):
     """The emulator's pick-and-place program recorded as the cell records it: robot_state at
     250 Hz, controller_status at 25 Hz. For the first ``settle_after_s`` the controller has
     applied ``applied_percent`` but not settled on it, and the robot still runs at 100 % (the
     planner's reaction): a measure that used those samples would scale 100 % speed up as if it
-    were ``applied_percent``. A StopMove is held for one second in the middle."""
+    were ``applied_percent``. A StopMove is held for one second in the middle.
+
+    ``late_ms``: every seventh joint sample is stamped that late on receipt and the one after
+    it is lost (a loaded gateway host, a sample the controller skipped), and the state's
+    velocities are the joints service's finite difference of consecutive stamped samples: the
+    raw velocities then spike."""
     prefix = "cellguard/@v1/cell1/irb120/"
     traj = PickPlaceTrajectory()
     frac = applied_percent / 100.0
@@ -98,8 +104,18 @@ def _program_recording(path, *, applied_percent: float, settle_after_s: float = 
                 st.header.stamp_ns = ns
                 w.write(prefix + "controller_status", st.SerializeToString(), log_time_ns=ns, publish_time_ns=ns)
             rate = 0.0 if held else (frac if settled else 1.0)
-            rs = pb.RobotState(positions_rad=traj.position_rad(tau).tolist(),
-                               velocities_rad_s=(traj.velocity_rad_per_tau(tau) * rate).tolist())
+            q = traj.position_rad(tau)
+            joints_ns = ns + (int(late_ms * 1e6) if late_ms and i % 7 == 3 else 0)
+            if late_ms and i % 7 == 4:
+                tau += 0.004 * rate
+                continue
+            if late_ms and i:
+                velocity = (q - last_q) / ((joints_ns - last_joints_ns) * 1e-9)
+            else:
+                velocity = traj.velocity_rad_per_tau(tau) * rate
+            last_q, last_joints_ns = q, joints_ns
+            rs = pb.RobotState(positions_rad=q.tolist(), velocities_rad_s=velocity.tolist(),
+                               joints_stamp_ns=joints_ns)
             rs.header.stamp_ns = ns
             w.write(prefix + "robot_state", rs.SerializeToString(), log_time_ns=ns + 1, publish_time_ns=ns + 1)
             tau += 0.004 * rate
@@ -123,8 +139,8 @@ def test_program_speed_measured_from_a_recording_at_half_override(tmp_path, caps
     data = json.loads((tmp_path / "ok" / "safety_report.json").read_text())
     ps = data["program_speed"]
     # scaled from 50 % to 100 %; the unsettled start (at twice the speed) and the held second
-    # are left out
-    assert ps["full_speed_mps"] == pytest.approx(truth, rel=0.01)
+    # are left out; the median of five keeps the peak within 0.5 %
+    assert truth * 0.995 <= ps["full_speed_mps"] <= truth * 1.001
     assert ps["samples"]["unsettled_or_held"] > 0 and ps["covers_configured"] is True
     assert ps["settled_motion_s"] == pytest.approx(2 * traj.period_s / 0.5, abs=0.1)
     assert "covers the measured" in capsys.readouterr().out
@@ -146,3 +162,22 @@ def test_program_speed_without_controller_status_is_not_checked(tmp_path, capsys
     out = capsys.readouterr().out
     assert "not checked" in out
     assert cli_main(["safety-report", "--out", str(tmp_path / "o"), "--recording", str(tmp_path / "none.mcap")]) == 2
+
+
+def test_program_speed_drops_the_spikes_of_late_joint_stamps(tmp_path):
+    # Joint samples stamped 3 ms late now and then, the next one lost (a loaded gateway host):
+    # the finite-difference velocities of the robot state spike; the time between samples
+    # floored at the sample period and the median of five keep the program's peak. (At 100 %:
+    # the unsettled start runs at the same speed.)
+    rec = tmp_path / "late.mcap"
+    traj = _program_recording(rec, applied_percent=100.0, late_ms=3.0)
+    truth = _program_full_speed_mps(traj)
+    motion = RobotMotion(load_robot_model(None))
+    ps = measure_program_speed(rec, motion)
+    assert ps["instantaneous_max_mps"] > 1.5 * truth
+    assert truth * 0.98 <= ps["full_speed_mps"] <= truth * 1.02, (ps["full_speed_mps"], truth)
+    assert ps["at_full_override_mps"] == pytest.approx(ps["full_speed_mps"])
+    # one sample each: the lost sample's interval (8 ms of motion over 5 ms of stamps) is the
+    # measure, 8/5 of the speed
+    single = measure_program_speed(rec, motion, median_of=1)
+    assert single["full_speed_mps"] > 1.4 * truth
