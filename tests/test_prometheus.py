@@ -5,6 +5,7 @@ import json
 import math
 import re
 import shutil
+import signal
 import subprocess
 import time
 import urllib.parse
@@ -108,7 +109,9 @@ scrape_configs:
                              f"--web.listen-address=127.0.0.1:{prom_port}"],
                             stdout=subprocess.DEVNULL, stderr=open(tmp_path / "prometheus.log", "wb"))
     out = tmp_path / "up"
-    cell = subprocess.Popen([venv_bin("cellguard"), "up", "--duration", "25", "--out", str(out), "--no-rerun",
+    # The cell runs until the quantile is read and checked, then is stopped (SIGINT, as Ctrl-C):
+    # a fixed duration left too little time for the 10 s rate window on a cold, loaded start.
+    cell = subprocess.Popen([venv_bin("cellguard"), "up", "--duration", "300", "--out", str(out), "--no-rerun",
                              "-l", f"tcp/127.0.0.1:{free_port()}", "--metrics-port", str(metrics_port)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -127,7 +130,7 @@ scrape_configs:
                 result = res[0]
                 break
             time.sleep(1)
-        assert result is not None, "no quantile from Prometheus: " + (tmp_path / "prometheus.log").read_text()[-2000:]
+        assert result is not None, f"no quantile from Prometheus (cell exit code {cell.poll()}): " + (tmp_path / "prometheus.log").read_text()[-2000:]
         assert result["metric"] == {"cell": "cell1", "robot": "irb120"}
         p99_s = float(result["value"][1])
         assert 0 < p99_s < 1.0
@@ -140,6 +143,8 @@ scrape_configs:
         n = query(prom_port, 'cellguard_hop_latency_seconds_count{hop="total"}')["data"]["result"]
         assert n and float(n[0]["value"][1]) > 0
     finally:
+        if cell.poll() is None:
+            cell.send_signal(signal.SIGINT)
         stdout, stderr = cell.communicate(timeout=120)
         prom.terminate()
         prom.wait(20)
