@@ -5,7 +5,8 @@ import math
 
 import pytest
 
-from cellguard.runtime.config import BusSettings, ConfigError, load_settings, parse_service_args
+from cellguard.runtime.config import (BusSettings, ConfigError, ProcessSettings, load_settings, parse_service_args,
+                                      parse_service_command_line, settings_json)
 from cellguard_governor.main import GovernorSettings
 from cellguard_mocap.main import MocapSettings
 
@@ -74,7 +75,7 @@ def test_base_from_mocap_must_be_rigid():
 
 
 def test_cpu_latency_request(tmp_path, monkeypatch):
-    """--cpu-latency-us reaches the bus settings; the request writes the value as a native
+    """--cpu-latency-us reaches the process settings; the request writes the value as a native
     int to the PM QoS device and holds it open; none is made for -1 or a missing device."""
     import logging
     import struct
@@ -82,11 +83,10 @@ def test_cpu_latency_request(tmp_path, monkeypatch):
     from cellguard.runtime.process import request_cpu_latency
 
     monkeypatch.delenv("CELLGUARD_CPU_LATENCY_US", raising=False)
-    bus, _ = parse_service_args("mocap", MocapSettings, ["--cpu-latency-us", "0"])
-    assert bus.cpu_latency_us == 0
-    assert parse_service_args("mocap", MocapSettings, [])[0].cpu_latency_us == -1
+    assert parse_service_command_line("mocap", MocapSettings, ["--cpu-latency-us", "0"]).process.cpu_latency_us == 0
+    assert parse_service_command_line("mocap", MocapSettings, []).process.cpu_latency_us == -1
     with pytest.raises(ConfigError, match="cpu_latency_us"):
-        BusSettings(cpu_latency_us=-5)
+        ProcessSettings(cpu_latency_us=-5)
     log = logging.getLogger("test")
     device = tmp_path / "cpu_dma_latency"
     device.write_bytes(b"")
@@ -100,3 +100,32 @@ def test_cpu_latency_request(tmp_path, monkeypatch):
         os.close(fd)
     assert request_cpu_latency(-1, log, device=str(device)) is None
     assert request_cpu_latency(0, log, device=str(tmp_path / "absent")) is None
+
+
+def test_process_settings_keep_their_spellings_and_leave_the_bus(tmp_path, monkeypatch):
+    """rt_priority, cpu_latency_us and log_format are read from the file's top level, from
+    CELLGUARD_<KEY> and from their flags as they were when BusSettings carried them; the bus
+    settings carry no process field, and the recorded configuration has them under "process"."""
+    import dataclasses
+
+    for var in ("CELLGUARD_RT_PRIORITY", "CELLGUARD_CPU_LATENCY_US", "CELLGUARD_LOG_FORMAT"):
+        monkeypatch.delenv(var, raising=False)
+    cfg = tmp_path / "cell.json5"
+    cfg.write_text('{rt_priority: 20, cpu_latency_us: 5, log_format: "json", cell: "filecell"}')
+    cmd = parse_service_command_line("governor", GovernorSettings, ["-c", str(cfg)])
+    assert (cmd.process.rt_priority, cmd.process.cpu_latency_us, cmd.process.log_format) == (20, 5, "json")
+    assert cmd.bus.cell == "filecell"
+    monkeypatch.setenv("CELLGUARD_RT_PRIORITY", "30")
+    assert parse_service_command_line("governor", GovernorSettings, ["-c", str(cfg)]).process.rt_priority == 30
+    cmd = parse_service_command_line("governor", GovernorSettings, ["-c", str(cfg), "--rt-priority", "40",
+                                                                    "--log-format", "text"])
+    assert (cmd.process.rt_priority, cmd.process.log_format) == (40, "text")
+    assert {f.name for f in dataclasses.fields(BusSettings)}.isdisjoint({f.name for f in dataclasses.fields(ProcessSettings)})
+    recorded = json.loads(settings_json(cmd.bus, cmd.settings, cmd.process))
+    assert recorded["process"] == {"rt_priority": 40, "cpu_latency_us": 5, "log_format": "text"}
+    assert "rt_priority" not in recorded["bus"]
+    assert parse_service_args("governor", GovernorSettings, ["-c", str(cfg)])[0] == cmd.bus   # the old call
+    monkeypatch.setenv("CELLGUARD_RT_PRIORITY", "100")
+    with pytest.raises(SystemExit) as exc:
+        parse_service_command_line("governor", GovernorSettings, [])
+    assert exc.value.code == 2

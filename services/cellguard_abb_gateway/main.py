@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 from cellguard.runtime import joint_sources, wire
 from cellguard.runtime.bus import Received, Wake
-from cellguard.runtime.config import ConfigError, parse_service_args
+from cellguard.runtime.config import ConfigError, ProcessSettings, parse_service_command_line
 from cellguard.runtime.messages import MessageError, Stamper, add_trace, check_speed_command, decode_received, now_ns
 from cellguard.runtime.service import EXPIRY_SLACK_S, ServiceRuntime
 from cellguard.v1 import messages_pb2 as pb
@@ -394,9 +394,9 @@ def watch_joints_only(rt, link, settings: GatewaySettings, frames: ControllerInp
             rt.set_state("JOINTS-ONLY", "abb_driver state server: joints only, speed not governed")
 
 
-def run(bus, settings: GatewaySettings) -> None:
+def run(bus, settings: GatewaySettings, *, process: ProcessSettings | None = None) -> None:
     host, port = parse_controller_url(settings.controller)
-    with ServiceRuntime("abb-gateway", bus, settings) as rt:
+    with ServiceRuntime("abb-gateway", bus, settings, process=process) as rt:
         frames = ControllerInput(rt, settings, host, port)
         actuation_pub = rt.publisher("actuation")
         actuation_stamper = Stamper("abb-gateway")
@@ -444,8 +444,9 @@ def run(bus, settings: GatewaySettings) -> None:
 
 
 def main(argv=None) -> int:
-    bus, settings = parse_service_args("abb-gateway", GatewaySettings, argv, description=__doc__.splitlines()[0])
-    run(bus, settings)
+    cmd = parse_service_command_line("abb-gateway", GatewaySettings, argv, description=__doc__.splitlines()[0])
+    bus, settings = cmd.bus, cmd.settings
+    run(bus, settings, process=cmd.process)
     return 0
 
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cellguard.runtime.config import ConfigError, parse_service_args
+from cellguard.runtime.config import ConfigError, ProcessSettings, parse_service_command_line
 from cellguard.runtime.liveliness import LiveSet
 from cellguard.runtime.messages import MessageError, Stamper, add_trace, decode_received, now_ns, set_vec3, vec3
 from cellguard.runtime.service import InputExpiry, ServiceRuntime
@@ -148,7 +148,7 @@ class SeparationComputer:
         return msg
 
 
-def run(bus, settings: DistanceSettings) -> None:
+def run(bus, settings: DistanceSettings, *, process: ProcessSettings | None = None) -> None:
     from cellguard.core.robot_model import load_robot_model
     from cellguard.core.workspace import Workspace
 
@@ -157,7 +157,7 @@ def run(bus, settings: DistanceSettings) -> None:
     workspace = Workspace(load_robot_model(settings.urdf or None))
     warm_up_workspace(workspace)   # compile before serving (and before SIGINT must be answered)
     computer = SeparationComputer(workspace, settings)
-    with ServiceRuntime("distance", bus, settings) as rt:
+    with ServiceRuntime("distance", bus, settings, process=process) as rt:
         pub = rt.publisher("separation")
         inbox = rt.inbox()
         inbox.subscribe(rt.session, rt.key("human"), "human")
@@ -233,8 +233,9 @@ def run(bus, settings: DistanceSettings) -> None:
 
 
 def main(argv=None) -> int:
-    bus, settings = parse_service_args("distance", DistanceSettings, argv, description=__doc__.splitlines()[0])
-    run(bus, settings)
+    cmd = parse_service_command_line("distance", DistanceSettings, argv, description=__doc__.splitlines()[0])
+    bus, settings = cmd.bus, cmd.settings
+    run(bus, settings, process=cmd.process)
     return 0
 
 

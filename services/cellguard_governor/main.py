@@ -30,7 +30,7 @@ import queue
 import sys
 import threading
 
-from cellguard.runtime.config import parse_service_args
+from cellguard.runtime.config import ProcessSettings, parse_service_command_line
 from cellguard.runtime.messages import MessageError, Stamper, add_trace, decode_received, now_ns, seal_speed_command
 from cellguard.runtime.service import InputExpiry, ServiceRuntime
 from cellguard.runtime.streams import encoding_for
@@ -61,9 +61,9 @@ def reset_reply(outcome: ResetOutcome, stamper: Stamper) -> pb.ResetReply:
     return msg
 
 
-def run(bus, settings: GovernorSettings) -> None:
+def run(bus, settings: GovernorSettings, *, process: ProcessSettings | None = None) -> None:
     gov = build_governor(settings)
-    with ServiceRuntime("governor", bus, settings) as rt:
+    with ServiceRuntime("governor", bus, settings, process=process) as rt:
         GovernorLoop(rt, gov, settings).serve()
 
 
@@ -200,8 +200,9 @@ class GovernorLoop:
 
 
 def main(argv=None) -> int:
-    bus, settings = parse_service_args("governor", GovernorSettings, argv, description=__doc__.splitlines()[0])
-    run(bus, settings)
+    cmd = parse_service_command_line("governor", GovernorSettings, argv, description=__doc__.splitlines()[0])
+    bus, settings = cmd.bus, cmd.settings
+    run(bus, settings, process=cmd.process)
     return 0
 
 

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cellguard.runtime import wire
-from cellguard.runtime.config import ConfigError, parse_service_args
+from cellguard.runtime.config import ConfigError, ProcessSettings, parse_service_command_line
 from cellguard.runtime.messages import MessageError, Stamper, add_trace, decode_received, now_ns
 from cellguard.runtime.service import ServiceRuntime
 from cellguard.v1 import messages_pb2 as pb
@@ -84,13 +84,13 @@ class JointChecker:
         return q
 
 
-def run(bus, settings: JointsSettings) -> None:
+def run(bus, settings: JointsSettings, *, process: ProcessSettings | None = None) -> None:
     from cellguard.core.robot_model import load_robot_model
 
     chain = load_robot_model(settings.urdf or None).chain
     checker = JointChecker(chain.lower_rad, chain.upper_rad, settings.limit_tolerance_rad,
                            j23_coupled=settings.j23_coupled)
-    with ServiceRuntime("joints", bus, settings) as rt:
+    with ServiceRuntime("joints", bus, settings, process=process) as rt:
         pub = rt.publisher("robot_state")
         inbox = rt.inbox()
         inbox.subscribe(rt.session, rt.key("joints/raw"), "raw")
@@ -142,8 +142,9 @@ def run(bus, settings: JointsSettings) -> None:
 
 
 def main(argv=None) -> int:
-    bus, settings = parse_service_args("joints", JointsSettings, argv, description=__doc__.splitlines()[0])
-    run(bus, settings)
+    cmd = parse_service_command_line("joints", JointsSettings, argv, description=__doc__.splitlines()[0])
+    bus, settings = cmd.bus, cmd.settings
+    run(bus, settings, process=cmd.process)
     return 0
 
 

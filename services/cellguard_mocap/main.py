@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cellguard.runtime.config import ConfigError, parse_service_args
+from cellguard.runtime.config import ConfigError, ProcessSettings, parse_service_command_line
 from cellguard.runtime.liveliness import LivelinessKeyError, declare_token
 from cellguard.runtime.messages import Stamper, add_trace, now_ns
 from cellguard.runtime.service import ServiceRuntime
@@ -102,11 +102,11 @@ class MocapSettings:
                 raise ConfigError(f"{name} {getattr(self, name)}: must be > 0")
 
 
-def run(bus, settings: MocapSettings) -> None:
+def run(bus, settings: MocapSettings, *, process: ProcessSettings | None = None) -> None:
     if settings.source in TRACKER_SOURCES:      # cellguard_mocap.tracker_source (needs the tracker libraries)
-        return run_tracker(bus, settings)
+        return run_tracker(bus, settings, process=process)
     if settings.source == "scripted":           # cellguard_mocap.scripted (scenario runs)
-        return run_scripted(bus, settings)
+        return run_scripted(bus, settings, process=process)
     base_from_mocap = np.array(settings.base_from_mocap).reshape(4, 4)
     source_id = settings.source_id or f"mocap/{settings.source}"
     if settings.source == "replay":
@@ -114,7 +114,7 @@ def run(bus, settings: MocapSettings) -> None:
         duration_s = rows[-1].t_s - rows[0].t_s
     else:
         sim = SimulatedReach()
-    with ServiceRuntime("mocap", bus, settings, source_id=source_id) as rt:
+    with ServiceRuntime("mocap", bus, settings, process=process, source_id=source_id) as rt:
         pub = rt.publisher("human")
         # Announce this source for as long as the session lives: the distance service tracks
         # the live sources (hot-swappable sensors) by this token and the header source id.
@@ -158,10 +158,11 @@ def run(bus, settings: MocapSettings) -> None:
 
 
 def main(argv=None) -> int:
-    bus, settings = parse_service_args("mocap", MocapSettings, argv, description=__doc__.splitlines()[0])
+    cmd = parse_service_command_line("mocap", MocapSettings, argv, description=__doc__.splitlines()[0])
+    bus, settings = cmd.bus, cmd.settings
     code = 0
     try:
-        run(bus, settings)
+        run(bus, settings, process=cmd.process)
     except (SourceError, LivelinessKeyError) as exc:
         print(f"cellguard-mocap: {exc}", file=sys.stderr)
         code = 2

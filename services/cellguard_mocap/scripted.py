@@ -57,7 +57,7 @@ def read_start_ns(path: str) -> int | None:
     return int(text)
 
 
-def run_scripted(bus, settings) -> None:
+def run_scripted(bus, settings, *, process=None) -> None:
     script = load_script(settings.script)
     start_file = script.data.get("start_file", "")
     # The published segments are the script's own arm (the truth uses the same radii).
@@ -65,7 +65,7 @@ def run_scripted(bus, settings) -> None:
                                    hand_radius_m=script.arm["hand_radius_m"])
     identity = np.eye(4)              # scripts are in the robot base frame
     source_id = settings.source_id or "mocap/scripted"
-    with ServiceRuntime("mocap", bus, settings, source_id=source_id) as rt:
+    with ServiceRuntime("mocap", bus, settings, process=process, source_id=source_id) as rt:
         pub = rt.publisher("human")
         token = declare_token(rt.session, bus, "mocap", source_id)
         stamper = Stamper(source_id)

@@ -45,7 +45,7 @@ def _copy_counters(rt, builder: PoseBuilder) -> None:
         rt.counters[name] = value
 
 
-def run_tracker(bus, settings) -> None:
+def run_tracker(bus, settings, *, process=None) -> None:
     builder, body_map = make_builder(settings)
     backend = make_backend(settings)
     backend.needs_rotation = set(builder.needs_rotation)
@@ -110,7 +110,7 @@ class FrameHandler:
 
 def _serve(bus, settings, builder: PoseBuilder, backend) -> None:
     source_id = settings.source_id or f"mocap/{settings.source}"
-    with ServiceRuntime("mocap", bus, settings, source_id=source_id) as rt:
+    with ServiceRuntime("mocap", bus, settings, process=process, source_id=source_id) as rt:
         pub = rt.publisher("human")
         token = declare_token(rt.session, bus, "mocap", source_id)  # noqa: F841 (kept alive)
         handler = FrameHandler(rt, settings, builder, pub, Stamper(source_id))

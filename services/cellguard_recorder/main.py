@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import zenoh
 
-from cellguard.runtime.config import ConfigError, parse_service_args
+from cellguard.runtime.config import ConfigError, ProcessSettings, parse_service_command_line
 from cellguard.runtime.messages import decode
 from cellguard.runtime.service import ServiceRuntime
 from cellguard.runtime.streams import KEY_PREFIX, split_key
@@ -114,7 +114,7 @@ def _log_time_ns(sample) -> int:
     return time.time_ns() if ts is None else ts.get_time_as_ntp64().as_nanos()
 
 
-def run(bus, settings: RecorderSettings, *, ready_event: threading.Event | None = None) -> dict:
+def run(bus, settings: RecorderSettings, *, process: ProcessSettings | None = None, ready_event: threading.Event | None = None) -> dict:
     os.makedirs(settings.out, exist_ok=True)
     view_factory = None
     if settings.rerun:
@@ -131,7 +131,7 @@ def run(bus, settings: RecorderSettings, *, ready_event: threading.Event | None 
             server = MetricsServer(metrics.registry, port=settings.metrics_port, host=settings.metrics_host)
         except OSError as exc:
             raise ConfigError(f"metrics_port {settings.metrics_port} on {settings.metrics_host}: {exc}") from None
-    with ServiceRuntime("recorder", bus, settings, stop_deadline_s=stop_deadline_s(settings)) as rt:
+    with ServiceRuntime("recorder", bus, settings, process=process, stop_deadline_s=stop_deadline_s(settings)) as rt:
         files = SegmentedRecording(settings.out, split_s=settings.split_s, split_bytes=settings.split_bytes,
                                    keep_days=settings.keep_days, keep_bytes=settings.keep_bytes,
                                    flush_period_s=settings.flush_period_s, view_factory=view_factory, log=rt.log)
@@ -257,9 +257,10 @@ STOP_DEADLINE_S = stop_deadline_s(RecorderSettings())
 
 
 def main(argv=None) -> int:
-    bus, settings = parse_service_args("recorder", RecorderSettings, argv, description=__doc__.splitlines()[0])
+    cmd = parse_service_command_line("recorder", RecorderSettings, argv, description=__doc__.splitlines()[0])
+    bus, settings = cmd.bus, cmd.settings
     try:
-        run(bus, settings)
+        run(bus, settings, process=cmd.process)
     except ConfigError as exc:
         print(f"cellguard-recorder: configuration error: {exc}", file=sys.stderr)
         return 2

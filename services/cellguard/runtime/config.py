@@ -53,23 +53,33 @@ class BusSettings:
     multicast_scouting: bool = False         # off: endpoints are explicit
     zenoh_config_file: str = ""              # a Zenoh JSON5 config file
     zenoh: dict = field(default_factory=dict, compare=False, hash=False)  # from the cellguard config file
-    rt_priority: int = 0                     # process: SCHED_FIFO priority 1..99, 0 = normal scheduling
-    cpu_latency_us: int = -1                 # process: PM QoS CPU wake-up latency request (us), -1 = none
-    log_format: str = "text"                 # process: text | json (one object per line: journald, Loki)
 
     def __post_init__(self):
         if self.mode not in ("peer", "client", "router"):
             raise ConfigError(f"mode {self.mode!r}: must be one of peer, client, router")
+        for name in ("cell", "robot"):
+            value = getattr(self, name)
+            if not value or any(c in value for c in "/*$?#@ "):
+                raise ConfigError(f"{name} {value!r}: must be a non-empty key chunk without / * $ ? # @ or spaces")
+
+
+@dataclass(frozen=True)
+class ProcessSettings:
+    """How the service's process runs (applied by ``cellguard.runtime.process`` when the
+    service starts). Spelled in the file, the environment and the flags as before they left
+    ``BusSettings``: ``rt_priority``, ``CELLGUARD_RT_PRIORITY``, ``--rt-priority`` and so on."""
+
+    rt_priority: int = 0                     # SCHED_FIFO priority 1..99, 0 = normal scheduling
+    cpu_latency_us: int = -1                 # PM QoS CPU wake-up latency request (us), -1 = none
+    log_format: str = "text"                 # text | json (one object per line: journald, Loki)
+
+    def __post_init__(self):
         if not 0 <= self.rt_priority <= 99:
             raise ConfigError(f"rt_priority {self.rt_priority}: must be within 0..99 (0 = normal scheduling)")
         if self.log_format not in ("text", "json"):
             raise ConfigError(f"log_format {self.log_format!r}: must be text or json")
         if not -1 <= self.cpu_latency_us <= 100_000:
             raise ConfigError(f"cpu_latency_us {self.cpu_latency_us}: must be within 0..100000 us (-1 = no request)")
-        for name in ("cell", "robot"):
-            value = getattr(self, name)
-            if not value or any(c in value for c in "/*$?#@ "):
-                raise ConfigError(f"{name} {value!r}: must be a non-empty key chunk without / * $ ? # @ or spaces")
 
 
 def _env_name(service: str, setting: str) -> str:
@@ -166,6 +176,7 @@ def add_bus_flags(parser: argparse.ArgumentParser) -> None:
                    help="enable multicast scouting")
     g.add_argument("--cell", help=f"cell name in key expressions (default {DEFAULT_CELL})")
     g.add_argument("--robot", help=f"robot name in key expressions (default {DEFAULT_ROBOT})")
+    g = parser.add_argument_group("process")
     g.add_argument("--rt-priority", type=int, help="run with SCHED_FIFO at this priority (1..99; needs root "
                                                    "or CAP_SYS_NICE; default 0 = normal scheduling)")
     g.add_argument("--cpu-latency-us", type=int, help="hold a PM QoS request for CPU wake-up latency <= this (us) "
@@ -249,35 +260,53 @@ def load_settings(service: str, settings_cls, *, file_data: dict | None = None, 
     return _build(settings_cls, layers)
 
 
+BUS_FILE_KEYS = ("cell", "robot")
+BUS_ENV_KEYS = ("cell", "robot", "mode", "connect", "listen")
+BUS_FLAG_KEYS = ("cell", "robot", "mode", "connect", "listen", "multicast_scouting")
+PROCESS_KEYS = tuple(f.name for f in fields(ProcessSettings))   # file, CELLGUARD_<KEY> and flags alike
+
+
 def load_bus(args: argparse.Namespace, *, file_data: dict | None = None, env=None) -> BusSettings:
     env = os.environ if env is None else env
     file_data = file_data or {}
-    layers: list[tuple[str, dict]] = []
-    file_layer = {k: file_data[k] for k in ("cell", "robot", "rt_priority", "cpu_latency_us", "log_format")
-                  if k in file_data}
+    file_layer = {k: file_data[k] for k in BUS_FILE_KEYS if k in file_data}
     if "zenoh" in file_data:
         file_layer["zenoh"] = file_data["zenoh"]
-    layers.append(("config file", file_layer))
-    env_layer = {}
-    for name in ("cell", "robot", "mode", "connect", "listen", "rt_priority", "cpu_latency_us", "log_format"):
-        var = "CELLGUARD_" + name.upper()
-        if var in env:
-            env_layer[name] = env[var]
+    env_layer = _env_layer(BUS_ENV_KEYS, env)
     if "ZENOH_CONFIG" in env:
         env_layer["zenoh_config_file"] = env["ZENOH_CONFIG"]
-    layers.append(("environment", env_layer))
-    flag_layer = {}
-    for name in ("cell", "robot", "mode", "connect", "listen", "multicast_scouting", "rt_priority", "cpu_latency_us",
-                 "log_format"):
-        value = getattr(args, name, None)
-        if value is not None:
-            flag_layer[name] = value
-    layers.append(("flags", flag_layer))
-    return _build(BusSettings, layers)
+    return _build(BusSettings, [("config file", file_layer), ("environment", env_layer),
+                                ("flags", _flag_layer(BUS_FLAG_KEYS, args))])
 
 
-def parse_service_args(service: str, settings_cls, argv=None, *, description: str = ""):
-    """Parse a service's command line: returns (BusSettings, settings)."""
+def load_process(args: argparse.Namespace, *, file_data: dict | None = None, env=None) -> ProcessSettings:
+    env = os.environ if env is None else env
+    file_layer = {k: v for k, v in (file_data or {}).items() if k in PROCESS_KEYS}
+    return _build(ProcessSettings, [("config file", file_layer), ("environment", _env_layer(PROCESS_KEYS, env)),
+                                    ("flags", _flag_layer(PROCESS_KEYS, args))])
+
+
+def _env_layer(names, env) -> dict:
+    return {name: env["CELLGUARD_" + name.upper()] for name in names if "CELLGUARD_" + name.upper() in env}
+
+
+def _flag_layer(names, args: argparse.Namespace) -> dict:
+    return {name: getattr(args, name) for name in names if getattr(args, name, None) is not None}
+
+
+@dataclass(frozen=True)
+class ServiceCommandLine:
+    """A service's command line, read: where it is on the bus, how its process runs, and its
+    own settings."""
+
+    bus: BusSettings
+    process: ProcessSettings
+    settings: object
+
+
+def parse_service_command_line(service: str, settings_cls, argv=None, *, description: str = "") -> ServiceCommandLine:
+    """Parse a service's command line (exit 2 naming the setting and its source when a value
+    cannot be used); logging is set up in the format asked for."""
     install_stop_handlers()   # first: a stop request during start-up is kept, not lost
     parser = argparse.ArgumentParser(prog=f"cellguard-{service}", description=description)
     add_bus_flags(parser)
@@ -286,16 +315,27 @@ def parse_service_args(service: str, settings_cls, argv=None, *, description: st
     try:
         file_data = read_config_file(args.config) if args.config else {}
         bus = load_bus(args, file_data=file_data)
+        process = load_process(args, file_data=file_data)
         flags = {k[len("setting_"):]: v for k, v in vars(args).items() if k.startswith("setting_")}
         settings = load_settings(service, settings_cls, file_data=file_data, flags=flags)
     except ConfigError as exc:
         parser.exit(2, f"cellguard-{service}: configuration error: {exc}\n")
-    setup_logging(f"cellguard-{service}", bus.log_format)   # with Zenoh's own log (RUST_LOG)
-    return bus, settings
+    setup_logging(f"cellguard-{service}", process.log_format)   # with Zenoh's own log (RUST_LOG)
+    return ServiceCommandLine(bus, process, settings)
 
 
-def settings_json(bus: BusSettings, settings) -> str:
-    """The effective configuration as JSON (recorded as MCAP metadata)."""
+def parse_service_args(service: str, settings_cls, argv=None, *, description: str = ""):
+    """(BusSettings, settings) of a service's command line, as before ``ProcessSettings``
+    (``parse_service_command_line`` has all three)."""
+    cmd = parse_service_command_line(service, settings_cls, argv, description=description)
+    return cmd.bus, cmd.settings
+
+
+def settings_json(bus: BusSettings, settings, process: ProcessSettings | None = None) -> str:
+    """The effective configuration as JSON (recorded as MCAP metadata): ``bus``, ``process``
+    and ``settings`` objects. (Recordings made before ``process`` existed carry its keys,
+    ``rt_priority``, ``cpu_latency_us`` and ``log_format``, inside ``bus``.)"""
     def plain(obj):
         return {k: v for k, v in dataclasses.asdict(obj).items()}
-    return json.dumps({"bus": plain(bus), "settings": plain(settings)}, sort_keys=True, default=str)
+    return json.dumps({"bus": plain(bus), "process": plain(process or ProcessSettings()), "settings": plain(settings)},
+                      sort_keys=True, default=str)

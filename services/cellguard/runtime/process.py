@@ -5,7 +5,7 @@ What a process asks of the machine before and while it serves, apart from the bu
 deadline), ``apply_rt_priority`` (SCHED_FIFO), ``request_cpu_latency`` and ``PerCpuLatency``
 (Linux PM QoS: how fast idle CPUs wake), ``freeze_startup_heap`` (no collection walks the
 start-up objects). ``cellguard.runtime.service.ServiceRuntime`` applies them; the command line
-(``cellguard.runtime.config.parse_service_args``) installs the stop handlers first of all.
+(``cellguard.runtime.config.parse_service_command_line``) installs the stop handlers first of all.
 """
 
 from __future__ import annotations

@@ -30,7 +30,7 @@ import zenoh
 
 from cellguard.runtime import logs
 from cellguard.runtime.bus import Inbox, Publisher, open_session
-from cellguard.runtime.config import BusSettings, settings_json
+from cellguard.runtime.config import BusSettings, ProcessSettings, settings_json
 from cellguard.runtime.messages import Stamper, now_ns
 from cellguard.runtime.process import (STOP_DEADLINE_S, STOP_REQUESTED, apply_rt_priority, freeze_startup_heap,
                                        install_stop_handlers, request_cpu_latency)
@@ -50,7 +50,7 @@ EXIT_FORCE_AFTER_S = 3.5
 
 def setup_logging(service: str, log_format: str = "text") -> logging.Logger:
     """stderr, as text or JSON lines (``cellguard.runtime.logs``). Zenoh's own log joins it in a
-    service's process (``parse_service_args``), not in one that embeds a runtime (tests)."""
+    service's process (``parse_service_command_line``), not in one that embeds a runtime (tests)."""
     return logs.setup_logging(f"cellguard-{service}", log_format, zenoh_log=False)
 
 
@@ -80,13 +80,15 @@ class InputExpiry:
 
 
 class ServiceRuntime:
-    def __init__(self, service: str, bus: BusSettings, settings, *, source_id: str | None = None,
-                 install_signals: bool = True, stop_deadline_s: float = STOP_DEADLINE_S):
+    def __init__(self, service: str, bus: BusSettings, settings, *, process: ProcessSettings | None = None,
+                 source_id: str | None = None, install_signals: bool = True,
+                 stop_deadline_s: float = STOP_DEADLINE_S):
         self.service = service
         self.bus = bus
+        self.process = process or ProcessSettings()
         self.settings = settings
         self.source_id = source_id or service
-        self.log = setup_logging(service, bus.log_format)
+        self.log = setup_logging(service, self.process.log_format)
         self.counters: Counter = Counter()
         self.state = "INIT"
         self.reason = "starting"
@@ -129,13 +131,13 @@ class ServiceRuntime:
 
     def _start(self):
         # Before Zenoh starts its threads, so they inherit the scheduling policy.
-        apply_rt_priority(self.bus.rt_priority, self.log)
-        self._cpu_latency_fd = request_cpu_latency(self.bus.cpu_latency_us, self.log)
+        apply_rt_priority(self.process.rt_priority, self.log)
+        self._cpu_latency_fd = request_cpu_latency(self.process.cpu_latency_us, self.log)
         self.session = open_session(self.bus)
         self._health_pub = Publisher(self.session, self.bus, f"health/{self.service}", express=False)
         self._health_stamper = Stamper(self.source_id)
         config_pub = Publisher(self.session, self.bus, f"config/{self.service}", express=False)
-        self._config_msg = pb.ServiceConfig(service=self.service, json=settings_json(self.bus, self.settings))
+        self._config_msg = pb.ServiceConfig(service=self.service, json=settings_json(self.bus, self.settings, self.process))
         Stamper(self.source_id).stamp(self._config_msg)
         config_pub.put(self._config_msg)
         self._publishers.append(config_pub)

@@ -95,8 +95,9 @@ def render(service: str) -> str:
               f"Each setting is a key of the `{service}` section of the cellguard configuration file "
               f"(`-c FILE`, JSON5), an environment variable `CELLGUARD_{service.upper().replace('-', '_')}_<NAME>`, "
               f"and a flag `--<name-with-dashes>`; a flag wins over the environment, the environment over the "
-              f"file. The bus options (`--mode`, `--connect`, `--listen`, `--cell`, `--robot`, `--rt-priority`, "
-              f"...) are common to every service: `cellguard-{service} --help`.", "",
+              f"file. The bus options (`--mode`, `--connect`, `--listen`, `--cell`, `--robot`, ...) and the process "
+              f"options (`--rt-priority`, `--cpu-latency-us`, `--log-format`) are common to every service: "
+              f"`cellguard-{service} --help`, [docs/configuration.md](../../docs/configuration.md).", "",
               "| setting | default | meaning |", "| --- | --- | --- |"]
     for name, default, help_text in settings_rows(cls):
         lines.append(f"| `{name}` | `{_markdown(default)}` | {_markdown(help_text)} |")
