@@ -16,7 +16,6 @@ stop. While an input stays missing or stale, the invalid separation is repeated 
 from __future__ import annotations
 
 import sys
-import threading
 import time
 from dataclasses import dataclass
 
@@ -25,7 +24,7 @@ import numpy as np
 from cellguard.runtime.config import ConfigError, parse_service_args
 from cellguard.runtime.liveliness import LiveSet
 from cellguard.runtime.messages import MessageError, Stamper, add_trace, decode_received, now_ns, set_vec3, vec3
-from cellguard.runtime.service import InputExpiry, ServiceRuntime
+from cellguard.runtime.service import InputExpiry, ServiceRuntime, serve_inputs
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_distance.sources import HumanSourceTracker
 
@@ -166,13 +165,13 @@ def run(bus, settings: DistanceSettings) -> None:
         sources = HumanSourceTracker(LiveSet(rt.session, bus, "mocap"), rt, age_limit_s=settings.human_age_limit_s)
         stamper = Stamper("distance")
         last_pub_ns = 0
-        expiry = InputExpiry()
+        expiry = InputExpiry(settings.timer_period_s)
         rt.set_state("WAITING", "no inputs yet")
 
         def step(ready: list[str]) -> None:
             """One pass: take what is new, publish a separation (or, with nothing new, an invalid
-            one when an input has gone stale). Runs under ``lock``: in the Zenoh callback thread
-            when a sample arrives, or in the loop below on its timer."""
+            one when an input has gone stale). Runs under ``serve_inputs``'s lock: in the Zenoh
+            callback thread when a sample arrives, or in its loop on the timer."""
             nonlocal last_pub_ns
             trigger = TRIGGER.TIMER
             receive_ns = now_ns()
@@ -204,12 +203,8 @@ def run(bus, settings: DistanceSettings) -> None:
             if trigger == TRIGGER.TIMER:
                 # Nothing new: only speak up when an input has gone stale; at once when its
                 # age limit has just run out, else once per period while it lasts.
-                expiry_ns = computer.next_expiry_ns()
-                expired = expiry.due(expiry_ns, now)
-                if expired:
-                    expiry.handled(expiry_ns)
-                if not computer.inputs_problem(now) or (
-                        not expired and (now - last_pub_ns) * 1e-9 < settings.timer_period_s * 0.9):
+                if not expiry.due_on_timer(computer.next_expiry_ns(), now, last_pub_ns) or \
+                        not computer.inputs_problem(now):
                     return
             msg = computer.compute(trigger, receive_ns)
             stamper.stamp(msg)
@@ -224,12 +219,7 @@ def run(bus, settings: DistanceSettings) -> None:
                 if msg.error.startswith("invalid input"):
                     rt.error("invalid_inputs", f"distance: {msg.error}")
 
-        lock = threading.Lock()
-        inbox.run_inline(step, lock, rt.fail)
-        while rt.running:
-            ready = inbox.wait(expiry.wait_s(settings.timer_period_s, computer.next_expiry_ns(), now_ns()))
-            with lock:
-                step(ready)
+        serve_inputs(rt, inbox, step, expiry, computer.next_expiry_ns)
 
 
 def main(argv=None) -> int:

@@ -28,11 +28,10 @@ from __future__ import annotations
 
 import queue
 import sys
-import threading
 
 from cellguard.runtime.config import parse_service_args
 from cellguard.runtime.messages import MessageError, Stamper, add_trace, decode_received, now_ns, seal_speed_command
-from cellguard.runtime.service import InputExpiry, ServiceRuntime
+from cellguard.runtime.service import InputExpiry, ServiceRuntime, serve_inputs
 from cellguard.runtime.streams import encoding_for
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_governor.governor import Governor, ResetOutcome
@@ -71,8 +70,8 @@ class GovernorLoop:
     """The governor on the bus: its inputs decided in order, a stop on the timer when an input
     is missing or stale, operator resets answered, the commands sealed and published.
 
-    ``step`` runs under one lock: in the Zenoh callback thread when a sample arrives
-    (``Inbox.run_inline``), or in ``serve``'s loop on its timer; it alone touches the governor."""
+    ``step`` runs under ``serve_inputs``'s lock: in the Zenoh callback thread when a sample
+    arrives, or in its loop on the timer; it alone touches the governor."""
 
     def __init__(self, rt: ServiceRuntime, gov: Governor, settings: GovernorSettings):
         self.rt, self.gov, self.settings = rt, gov, settings
@@ -98,19 +97,13 @@ class GovernorLoop:
         self.stamper = Stamper("governor")
         self.last_pub_ns = 0
         rt.set_state(gov.state, gov.health_reason)
-        self.expiry = InputExpiry()
+        self.expiry = InputExpiry(settings.period_s)
 
     def serve(self) -> None:
         """Until the service stops: a step on every input (inline) and on the timer, which
         wakes at the period or when the newest input goes over its age limit, if sooner."""
-        rt, gov, inbox = self.rt, self.gov, self.inbox
-        lock = threading.Lock()
-        inbox.run_inline(self.step, lock, rt.fail)
         try:
-            while rt.running:
-                ready = inbox.wait(self.expiry.wait_s(self.settings.period_s, gov.next_expiry_ns(), now_ns()))
-                with lock:
-                    self.step(ready)
+            serve_inputs(self.rt, self.inbox, self.step, self.expiry, self.gov.next_expiry_ns)
         finally:
             self.queryable.undeclare()
 
@@ -119,10 +112,7 @@ class GovernorLoop:
         or stale), answer reset queries, publish."""
         expiry_ns = self.gov.next_expiry_ns()
         cmds, t_ns = self._decide_inputs(ready, now_ns())
-        expired = self.expiry.due(expiry_ns, t_ns)
-        if not cmds and (expired or (t_ns - self.last_pub_ns) * 1e-9 >= self.settings.period_s * 0.9):
-            if expired:
-                self.expiry.handled(expiry_ns)
+        if not cmds and self.expiry.due_on_timer(expiry_ns, t_ns, self.last_pub_ns):
             cmd = self.gov.on_timer(t_ns)
             if cmd is not None:
                 cmds.append((cmd, t_ns, ()))

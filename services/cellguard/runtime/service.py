@@ -10,10 +10,12 @@ A service's ``run(bus, settings)`` does::
         while rt.running:
             ...
 
-SIGINT and SIGTERM end the loop (``rt.running`` turns False); leaving the ``with`` block
-closes publishers and the session. Health (state, reason, counters, last error) is published
-on ``health/<service>`` about twice a second and at once on every state change. The effective
-configuration is published on ``config/<service>`` and answered to queries on that key.
+(A service that steps on each input as it arrives and on a timer has that loop in
+``serve_inputs``.) SIGINT and SIGTERM end the loop (``rt.running`` turns False); leaving the
+``with`` block closes publishers and the session. Health (state, reason, counters, last
+error) is published on ``health/<service>`` about twice a second and at once on every state
+change. The effective configuration is published on ``config/<service>`` and answered to
+queries on that key.
 """
 
 from __future__ import annotations
@@ -64,19 +66,46 @@ class InputExpiry:
     has just passed and not yet been acted on. This is what makes a lost input stop the
     robot at its age limit rather than up to one period later. Deadlines are time_ns; 0 = none."""
 
-    def __init__(self) -> None:
+    def __init__(self, period_s: float) -> None:
+        self.period_s = period_s
         self.handled_ns = 0
 
-    def wait_s(self, period_s: float, expiry_ns: int, now_ns: int) -> float:
+    def wait_s(self, expiry_ns: int, now_ns: int) -> float:
         if expiry_ns and expiry_ns != self.handled_ns:
-            return max(0.0, min(period_s, (expiry_ns - now_ns) * 1e-9 + EXPIRY_SLACK_S))
-        return period_s
+            return max(0.0, min(self.period_s, (expiry_ns - now_ns) * 1e-9 + EXPIRY_SLACK_S))
+        return self.period_s
 
     def due(self, expiry_ns: int, now_ns: int) -> bool:
         return bool(expiry_ns) and now_ns >= expiry_ns and expiry_ns != self.handled_ns
 
     def handled(self, expiry_ns: int) -> None:
         self.handled_ns = expiry_ns
+
+    def due_on_timer(self, expiry_ns: int, now_ns: int, last_pub_ns: int) -> bool:
+        """Whether a step with nothing new acts now: the deadline ``expiry_ns`` has just passed
+        (it is marked handled here, so it is acted on once), or a period has gone by since the
+        last publication ``last_pub_ns`` (0.9 of one: a timer that wakes a little early still
+        acts once a period)."""
+        if self.due(expiry_ns, now_ns):
+            self.handled(expiry_ns)
+            return True
+        return (now_ns - last_pub_ns) * 1e-9 >= self.period_s * 0.9
+
+
+def serve_inputs(rt: ServiceRuntime, inbox: Inbox, step, expiry: InputExpiry, next_expiry_ns) -> None:
+    """A service's loop until it stops: ``step(ready_names)`` on every input, inline in the
+    Zenoh callback thread (``Inbox.run_inline``; an error there goes to ``rt.fail``), and on
+    the timer, which wakes after ``expiry.period_s`` or, when sooner, just after
+    ``next_expiry_ns()`` (the newest input's age limit, time_ns; 0 = none) runs out, with
+    ``ready_names`` empty or naming the inputs that arrived while a step was running. One
+    lock is held around every step, so steps never overlap; the step decides what the timer
+    does (``InputExpiry.due_on_timer``)."""
+    lock = threading.Lock()
+    inbox.run_inline(step, lock, rt.fail)
+    while rt.running:
+        ready = inbox.wait(expiry.wait_s(next_expiry_ns(), now_ns()))
+        with lock:
+            step(ready)
 
 
 class ServiceRuntime:
