@@ -14,7 +14,7 @@ def _load_numba():
     if os.environ.get("CELLGUARD_NO_NUMBA", "") not in ("", "0"):
         return None
     try:
-        import numba
+        import numba   # local: skipped with CELLGUARD_NO_NUMBA=1; may be absent (numpy kernels then)
     except ImportError:  # pragma: no cover - depends on the environment
         return None
     return numba

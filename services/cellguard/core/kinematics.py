@@ -77,7 +77,7 @@ class Chain:
     @classmethod
     def from_urdf(cls, path: str | Path) -> "Chain":
         """Parse a URDF file (meshes are not loaded). Raises ModelLoadError on failure."""
-        import yourdfpy
+        import yourdfpy   # local: yourdfpy (with trimesh) costs 0.57 s at import; only a URDF load needs it
 
         path = Path(path)
         if not path.is_file():

@@ -288,6 +288,7 @@ class HumanMotion:
 def predicted_segments(est: HumanEstimate, tau_s: float, *, mode: str, human_speed_mps: float, margin_m: float = 0.0):
     """HumanSegments at ``tau_s`` ahead: grown by ``human_speed_mps * tau_s`` (``grow``) or moved
     by the measured velocity (``extrapolate``); ``margin_m`` is added to every radius."""
+    # local: cellguard.core.workspace costs the governor 0.04 s at start-up; the bound method needs none
     from cellguard.core.workspace import HumanSegment
 
     out = []

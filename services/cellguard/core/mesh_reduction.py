@@ -38,6 +38,7 @@ import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import fcl
 import numpy as np
 
 from cellguard.core.geometry import InvalidInput, readonly
@@ -99,8 +100,6 @@ class PointToMesh:
     """Exact distances from points to a triangle mesh (fcl BVH, triangle-triangle)."""
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
-        import fcl
-
         self._fcl = fcl
         bvh = fcl.BVHModel()
         bvh.beginModel(len(vertices), len(faces))
@@ -139,7 +138,7 @@ class PointToMesh:
 
 def _point_triangle_distance(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Exact distance from points (n, 3) to triangles (n, 3, 3), pairwise. Shape (n,)."""
-    from trimesh.triangles import closest_point
+    from trimesh.triangles import closest_point   # local: trimesh costs 0.45 s at import; only a cache miss needs it
 
     if len(points) == 0:
         return np.zeros(0)
@@ -240,7 +239,7 @@ def _cache_key(source_sha: str, max_deviation_m: float) -> str:
 
 
 def _simplify(vertices, faces, reduction: float, agg: float):
-    import fast_simplification
+    import fast_simplification   # local: fast_simplification costs 0.03 s at import; only a cache miss needs it
 
     if reduction <= 0.0:
         return np.array(vertices), np.array(faces)

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,6 +44,7 @@ from cellguard.core.geometry import (
     z_axis_frame,
 )
 from cellguard.core.kinematics import Chain
+from cellguard.core.mesh_reduction import reduce_primitive
 
 __all__ = [
     "PRIMITIVE_KINDS",
@@ -171,7 +173,7 @@ class Primitive:
 
     def to_trimesh(self):
         """A trimesh.Trimesh of the primitive in the link frame (for drawing and tests)."""
-        import trimesh
+        import trimesh   # local: trimesh costs 0.5 s at import; only drawing and tests need it
 
         t = np.array(self.link_from_geometry)
         if self.kind == "mesh":
@@ -334,7 +336,7 @@ def load_robot_model(
         raise InvalidInput("max_deviation_m", f"must be finite and > 0, got {max_deviation_m}")
     path = Path(urdf_path) if urdf_path is not None else default_urdf_path()
     path = path.resolve()
-    import yourdfpy
+    import yourdfpy   # local: yourdfpy (with trimesh) costs 0.57 s; importers such as probe --help need none
 
     if not path.is_file():
         raise ModelLoadError(f"urdf_path: file not found: {path}")
@@ -361,8 +363,6 @@ def load_robot_model(
         primitives.append(_primitive_from_tool(spec, chain, path, search))
 
     if mesh_mode == "reduced":
-        from cellguard.core.mesh_reduction import reduce_primitive
-
         primitives = [
             reduce_primitive(p, max_deviation_m=max_deviation_m, cache_dir=cache_dir) if p.kind == "mesh" else p
             for p in primitives
@@ -505,8 +505,6 @@ def _package_name(d: Path) -> str | None:
     if not xml.is_file():
         return None
     try:
-        import re
-
         m = re.search(r"<name>\s*([^<\s]+)\s*</name>", xml.read_text(errors="replace"))
         return m.group(1) if m else None
     except OSError:
@@ -515,7 +513,7 @@ def _package_name(d: Path) -> str | None:
 
 def _load_mesh(file: Path, link: str, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Load a mesh file as one triangle soup (scene geometry flattened with its transforms)."""
-    import trimesh
+    import trimesh   # local: trimesh costs 0.5 s at import; only mesh files need it
 
     try:
         loaded = trimesh.load(str(file), force="mesh", process=False)

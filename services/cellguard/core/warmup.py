@@ -8,15 +8,19 @@ cannot even handle SIGINT). Services also call ``warm_up_workspace`` before serv
 from __future__ import annotations
 
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
+
+from cellguard.core.lookahead import RobotMotion
+from cellguard.core.robot_model import load_robot_model
+from cellguard.core.workspace import HumanSegment, Workspace
 
 
 def warm_up_workspace(workspace) -> None:
     """One distance query at the middle of the joint range (compiles the hot path)."""
-    from cellguard.core.workspace import HumanSegment
-
     chain = workspace.model.chain
     q = (np.asarray(chain.lower_rad) + np.asarray(chain.upper_rad)) / 2
     segs = [HumanSegment(name="forearm", a=np.array([0.4, -0.4, 0.3]), b=np.array([0.4, -0.2, 0.3]), radius_m=0.05),
@@ -27,13 +31,7 @@ def warm_up_workspace(workspace) -> None:
 def warm_up_mesh_kernels() -> None:
     """Both mesh narrow-phase kernels (robots with mesh geometry: CAD URDFs, mesh tools),
     on the default model with a small mesh tool."""
-    import tempfile
-    from pathlib import Path
-
-    import trimesh
-
-    from cellguard.core.robot_model import load_robot_model
-    from cellguard.core.workspace import HumanSegment, Workspace
+    import trimesh   # local: trimesh costs 0.44 s at import; the distance service imports this module, needs none
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "tool.stl"
@@ -47,20 +45,12 @@ def warm_up_mesh_kernels() -> None:
 
 def main(argv=None) -> int:
     t0 = time.perf_counter()
-    from cellguard.core.robot_model import load_robot_model
-    from cellguard.core.workspace import Workspace
-
     model = load_robot_model()
     warm_up_workspace(Workspace(model))
     warm_up_mesh_kernels()
     model.chain.link_poses(np.zeros(len(model.chain.joint_names)))
-    try:
-        from cellguard.core.lookahead import RobotMotion
-
-        n = len(model.chain.joint_names)
-        RobotMotion(model)._run(np.zeros(n), np.zeros(n), 1, np.zeros(3), None)
-    except ImportError:
-        pass
+    n = len(model.chain.joint_names)
+    RobotMotion(model)._run(np.zeros(n), np.zeros(n), 1, np.zeros(3), None)
     print(f"numba kernels compiled and cached in {time.perf_counter() - t0:.1f} s")
     return 0
 

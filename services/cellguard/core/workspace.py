@@ -42,6 +42,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
+import fcl
 import numpy as np
 
 from cellguard.core.geometry import (
@@ -241,8 +242,6 @@ class Workspace:
     updated in place); use one Workspace per thread."""
 
     def __init__(self, model: RobotModel) -> None:
-        import fcl
-
         self._fcl = fcl
         self.model = model
         chain = model.chain
