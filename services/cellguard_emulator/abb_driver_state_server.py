@@ -32,6 +32,7 @@ from __future__ import annotations
 import logging
 import math
 import select
+import signal
 import socket
 import struct
 import threading
@@ -211,8 +212,6 @@ class AbbDriverStateServer:
 def run(config: StateServerConfig, *, duration_s: float | None, print_line) -> int:
     """Run as a process until ``duration_s`` or SIGINT/SIGTERM (the caller's signal handlers set
     the returned-on event). Prints ``LISTENING <port>``."""
-    import signal
-
     done = threading.Event()
     previous = {s: signal.signal(s, lambda *_: done.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     server = AbbDriverStateServer(config)

@@ -10,6 +10,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cellguard.core.kinematics import Chain
+from cellguard.core.robot_model import default_urdf_path
+
 
 @dataclass(frozen=True, slots=True)
 class JointLimits:
@@ -38,9 +41,6 @@ class JointLimits:
 
 def load_limits(urdf_path=None) -> JointLimits:
     """Joint limits of the robot model (default: the project's IRB-120 URDF)."""
-    from cellguard.core.kinematics import Chain
-    from cellguard.core.robot_model import default_urdf_path
-
     chain = Chain.from_urdf(urdf_path or default_urdf_path())
     return JointLimits(
         lower_rad=chain.lower_rad,

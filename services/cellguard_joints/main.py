@@ -85,6 +85,7 @@ class JointChecker:
 
 
 def run(bus, settings: JointsSettings) -> None:
+    # local: the robot model's modules cost 0.3 s at import (numba kernels); --help needs none
     from cellguard.core.robot_model import load_robot_model
 
     chain = load_robot_model(settings.urdf or None).chain

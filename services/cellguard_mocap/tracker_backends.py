@@ -26,6 +26,8 @@ import sys
 import threading
 import time
 
+import motioncapture
+
 from cellguard.core.body import marker_key
 from cellguard.runtime.messages import now_ns
 from cellguard_mocap.tracker import TrackerFrame
@@ -89,8 +91,6 @@ class MotionCaptureBackend(_Queued):
         self.needs_rotation: set[str] = set()   # rigid bodies whose rotation a point offset needs
 
     def connect(self) -> None:
-        import motioncapture   # optional dependency, only for these sources
-
         where = self.options.get("hostname", "")
         print(f"cellguard-mocap: connecting to {self.kind} {where} (libmotioncapture {motioncapture.__version__}); "
               f"the process exits if it does not answer within {self.connect_timeout_s:g} s", file=sys.stderr,
@@ -151,7 +151,7 @@ class NatNetBackend(_Queued):
     def __init__(self, server: str, *, local_address: str = "127.0.0.1", multicast_address: str = "239.255.42.99",
                  command_port: int = 1510, data_port: int = 1511, connect_timeout_s: float = 5.0):
         super().__init__()
-        import natnet   # optional dependency, only for this source
+        import natnet   # local: natnet costs 0.05 s at start-up; only the natnet source uses it
 
         self._natnet = natnet
         self.server = server

@@ -118,12 +118,14 @@ def run(bus, settings: RecorderSettings, *, ready_event: threading.Event | None 
     os.makedirs(settings.out, exist_ok=True)
     view_factory = None
     if settings.rerun:
+        # local: rerun costs 0.5 s at start-up; --help and rerun: false need none
         from cellguard_recorder.rerun_view import WorkspaceView
 
         def view_factory(path):
             return WorkspaceView(path, urdf=settings.urdf or None, rate_hz=settings.rerun_rate_hz)
     metrics = server = None
     if settings.metrics_port:
+        # local: prometheus_client costs 0.04 s at start-up; only metrics_port (default off) uses it
         from cellguard.telemetry.metrics import CellMetrics, MetricsServer
 
         metrics = CellMetrics(bus.cell, bus.robot)

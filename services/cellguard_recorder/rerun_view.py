@@ -8,6 +8,7 @@ import time
 import numpy as np
 import rerun as rr
 
+from cellguard.core.robot_model import load_robot_model
 from cellguard.runtime.messages import vec3
 from cellguard.v1 import messages_pb2 as pb
 
@@ -33,8 +34,6 @@ class WorkspaceView:
     """Feeds decoded bus messages to a Rerun recording saved at ``path`` (throttled)."""
 
     def __init__(self, path: str, *, urdf: str | None = None, rate_hz: float = 25.0):
-        from cellguard.core.robot_model import load_robot_model
-
         self.model = load_robot_model(urdf)
         self.rec = rr.RecordingStream("cellguard_workspace")
         self.rec.save(path)

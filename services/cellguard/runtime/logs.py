@@ -23,6 +23,8 @@ import re
 import sys
 import threading
 
+import zenoh
+
 LOG_FORMATS = ("text", "json")
 ZENOH_LOG_DEFAULT = "warn"          # Zenoh's level when RUST_LOG is unset
 _PIPE_BYTES = 1 << 20               # F_SETPIPE_SZ: room for bursts
@@ -114,8 +116,6 @@ class _ZenohLogBridge:
             if cls._started:
                 return
             cls._started = True
-        import zenoh  # a service has it loaded already; tools that never open a session need not
-
         read_fd, write_fd = os.pipe()
         try:
             fcntl.fcntl(write_fd, _F_SETPIPE_SZ, _PIPE_BYTES)

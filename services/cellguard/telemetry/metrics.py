@@ -36,7 +36,7 @@ from __future__ import annotations
 import threading
 import time
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 
 from cellguard.telemetry.hops import HOPS, TOTAL, hops_ms
@@ -184,8 +184,6 @@ class MetricsServer:
     """Serves a registry over HTTP at ``http://HOST:PORT/metrics`` (a daemon thread)."""
 
     def __init__(self, registry: CollectorRegistry, *, port: int, host: str = "127.0.0.1"):
-        from prometheus_client import start_http_server
-
         self._server, self._thread = start_http_server(port, addr=host, registry=registry)
         self.host = host
         self.port = self._server.server_port
