@@ -32,6 +32,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+import json5
 import yaml
 
 RECORDERS_FILE = "cellguard-recorders.json"
@@ -369,8 +370,6 @@ def main(argv=None) -> int:
 
 
 def _main_zenoh(args) -> int:
-    import json5
-
     base_path = args.base or str(SECURE_BASE_CONFIG if args.secure else BASE_CONFIG)
     try:
         base = json5.loads(Path(base_path).read_text(encoding="utf-8"))

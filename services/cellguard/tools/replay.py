@@ -38,6 +38,8 @@ from cellguard.runtime.bus import open_session
 from cellguard.runtime.config import DEFAULT_ZENOH_PORT, BusSettings, ConfigError
 from cellguard.runtime.messages import now_ns
 from cellguard.runtime.streams import KEY_PREFIX, encoding_for, key, message_type, split_key
+from cellguard.telemetry.latency import format_table
+from cellguard.tools.report import compute_report, iter_recording, write_report
 from cellguard.v1 import messages_pb2 as pb
 
 INPUT_STREAMS = ("human", "joints/raw", "robot_state")
@@ -187,8 +189,6 @@ def compare_recordings(original_mcap: str, rerun_mcap: str) -> dict:
     ``human_stamp_ns`` in the recording), human-triggered messages only. Differences are
     re-run minus recorded.
     """
-    from cellguard.tools.report import iter_recording
-
     orig_sep, orig_cmd = {}, {}
     orig_states: dict[str, int] = {}
     for stream, _t, msg, _log in iter_recording(original_mcap, streams={"separation", "speed_cmd"}):
@@ -327,6 +327,7 @@ def _main(argv=None) -> int:
     cell_procs = None
     with open_session(bus) as session:
         if run:
+            # local: the launcher costs 0.03 s at import; only --run uses it
             from cellguard.tools.launcher import Cell
             out_dir = args.out or os.path.join("runs", time.strftime("replay-%Y%m%d-%H%M%S"))
             os.makedirs(out_dir, exist_ok=True)
@@ -369,9 +370,6 @@ def _main(argv=None) -> int:
     if bad_codes:
         print(f"cellguard replay: stages exited with errors: {bad_codes} (logs in {out_dir})", file=sys.stderr)
         return 1
-    from cellguard.telemetry.latency import format_table
-    from cellguard.tools.report import compute_report, write_report
-
     rerun_mcap = os.path.join(out_dir, "recording.mcap")
     report = compute_report(rerun_mcap)
     write_report(report, out_dir)

@@ -315,7 +315,7 @@ def _progress(total: int, enabled: bool):
     if not enabled:
         return None
     try:
-        from tqdm import tqdm
+        from tqdm import tqdm   # local: tqdm costs 0.04 s at import; only --progress uses it
     except ImportError:
         return None
     return tqdm(total=total, unit="msg", unit_scale=True, desc="report", file=sys.stderr, mininterval=0.5)
@@ -418,10 +418,10 @@ def write_figures(report: dict, series: dict, out_dir: str) -> dict[str, str]:
     """PNG figures of a report: the paper's Fig. 3 (full range, log counts) and Fig. 4 (zoom
     near the mean, with the normal model), latency over time, distance and override over time.
     Returns figure key -> path."""
-    import matplotlib
+    import matplotlib   # local: matplotlib (with pyplot) costs 0.45 s at import; only the figures need it
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt   # local: must follow matplotlib.use("Agg")
 
     os.makedirs(out_dir, exist_ok=True)
     paths = {k: os.path.join(out_dir, name) for k, name in FIGURES.items()}

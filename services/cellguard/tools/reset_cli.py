@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from cellguard.runtime.bus import open_session
 from cellguard.runtime.config import ConfigError, add_bus_flags, load_bus, read_config_file
 from cellguard.runtime.streams import key
 from cellguard.v1 import messages_pb2 as pb
@@ -28,8 +29,6 @@ def main(argv=None) -> int:
     except ConfigError as exc:
         print(f"cellguard reset: configuration error: {exc}", file=sys.stderr)
         return 2
-    from cellguard.runtime.bus import open_session
-
     reset_key = key(bus.cell, bus.robot, "governor/reset")
     replies = []
     with open_session(bus) as session:

@@ -39,7 +39,9 @@ import numpy as np
 from cellguard.runtime.config import ConfigError, load_settings, read_config_file
 from cellguard.core.iso15066 import ISO13855_K_REACH_MPS, ISO13855_K_WALK_MPS, breakdown, iso13855_separation_m, \
     iso_override
+from cellguard.core.lookahead import RobotMotion
 from cellguard.core.speed_law import LasotaParams, lasota_override_percent
+from cellguard_governor.settings import GovernorSettings
 
 FIG2_MODES = ((0.5, "gamma 0.5: slowly at first, then quickly (Fig. 2 green dashed)", "g", "--"),
               (1.0, "gamma 1: balanced (Fig. 2 blue solid)", "b", "-"),
@@ -102,10 +104,10 @@ def compute(settings) -> dict:
 
 
 def _plot(report: dict, settings, out_dir: str) -> list[str]:
-    import matplotlib
+    import matplotlib   # local: matplotlib (with pyplot) costs 0.45 s at import; --help needs none
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt   # local: must follow matplotlib.use("Agg")
 
     files = []
     law = settings.lasota()
@@ -213,8 +215,8 @@ def write_report(settings, out_dir: str, *, recording=None) -> dict:
     configured one (``program_speed``)."""
     os.makedirs(out_dir, exist_ok=True)
     report = compute(settings)
-    if recording is not None:   # imported here (start-up time): the robot model's libraries only with --recording
-        from cellguard.core.lookahead import RobotMotion
+    if recording is not None:
+        # local: program_speed and the robot model cost 0.07 s at import; only --recording uses them
         from cellguard.core.robot_model import load_robot_model
         from cellguard.tools.program_speed import measure_program_speed, verdict
 
@@ -229,8 +231,6 @@ def write_report(settings, out_dir: str, *, recording=None) -> dict:
 
 
 def main(argv=None) -> int:
-    from cellguard_governor.settings import GovernorSettings
-
     parser = argparse.ArgumentParser(prog="cellguard safety-report", description=__doc__.splitlines()[0])
     parser.add_argument("-c", "--config", metavar="FILE", help="cellguard JSON5 configuration (default: built-in defaults)")
     parser.add_argument("--out", metavar="DIR", default="safety_report", help="output directory (default safety_report)")
