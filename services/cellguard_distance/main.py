@@ -21,6 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cellguard.core.robot_model import load_robot_model
+from cellguard.core.warmup import warm_up_workspace
+from cellguard.core.workspace import HumanSegment, InvalidInput, Workspace
 from cellguard.runtime.config import ConfigError, ProcessSettings, parse_service_command_line
 from cellguard.runtime.liveliness import LiveSet
 from cellguard.runtime.messages import MessageError, Stamper, add_trace, decode_received, now_ns, set_vec3, vec3
@@ -46,8 +49,6 @@ class DistanceSettings:
 
 def human_segments(pose: pb.HumanPose):
     """The pose's segments for the workspace, named ``<person>/<segment>`` (see ``split_segment_name``)."""
-    from cellguard.core.workspace import HumanSegment
-
     shapes = {pb.Segment.CAPSULE: "capsule", pb.Segment.CYLINDER: "cylinder"}
     person = pose.person_id
     return [HumanSegment(name=f"{s.person_id or person}/{s.name}", a=vec3(s.a), b=vec3(s.b), radius_m=s.radius_m,
@@ -112,8 +113,6 @@ class SeparationComputer:
         return ""
 
     def compute(self, trigger: int, receive_ns: int) -> pb.Separation:
-        from cellguard.core.workspace import InvalidInput
-
         now = now_ns()
         msg = pb.Separation(trigger=trigger)
         if self.human is not None:
@@ -148,11 +147,6 @@ class SeparationComputer:
 
 
 def run(bus, settings: DistanceSettings, *, process: ProcessSettings | None = None) -> None:
-    from cellguard.core.robot_model import load_robot_model
-    from cellguard.core.workspace import Workspace
-
-    from cellguard.core.warmup import warm_up_workspace
-
     workspace = Workspace(load_robot_model(settings.urdf or None))
     warm_up_workspace(workspace)   # compile before serving (and before SIGINT must be answered)
     computer = SeparationComputer(workspace, settings)

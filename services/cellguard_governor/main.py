@@ -29,6 +29,8 @@ from __future__ import annotations
 import queue
 import sys
 
+from cellguard.core.robot_model import load_robot_model
+from cellguard.core.workspace import Workspace
 from cellguard.runtime.config import ProcessSettings, parse_service_command_line
 from cellguard.runtime.messages import MessageError, Stamper, add_trace, decode_received, now_ns, seal_speed_command
 from cellguard.runtime.service import InputExpiry, ServiceRuntime, serve_inputs
@@ -44,12 +46,8 @@ def build_governor(settings: GovernorSettings) -> Governor:
     """A Governor with the robot model and workspace its settings need."""
     model = workspace = None
     if settings.needs_model:
-        from cellguard.core.robot_model import load_robot_model
-
         model = load_robot_model(settings.urdf or None)
         if settings.lookahead and settings.lookahead_method == "geometric":
-            from cellguard.core.workspace import Workspace
-
             workspace = Workspace(model)
     return Governor(settings, model=model, workspace=workspace)
 

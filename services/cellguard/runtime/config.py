@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import inspect
 import json
 import os
 import re
@@ -191,8 +192,6 @@ def settings_help(settings_cls) -> dict[str, str]:
     """Each setting's help text: the field's ``metadata["help"]``, else the comment after the
     field in the dataclass's source, else the comment block right above it (one place: the
     dataclass; ``--help`` and the service READMEs, cellguard.tools.service_docs, both read it here)."""
-    import inspect
-
     comments: dict[str, str] = {}
     try:
         src = inspect.getsource(settings_cls)

@@ -49,6 +49,8 @@ def run_selection(suite, scenarios, laws, out: Path, *, plots: bool = True, resu
     """Run and evaluate every (scenario, law), one at a time; then write the report.
 
     ``resume``: keep the runs in ``out`` that already ran (``run.json`` status ``ran``)."""
+    # local: running and reporting pull in the governor, the bus and the recording reader (0.3 s at
+    # import); `list` and `check` read the suite only
     from cellguard.tools.scenarios.report import write_report
     from cellguard.tools.scenarios.runner import run_scenario
     from cellguard.tools.scenarios.truth import evaluate_run, truth_workspaces
@@ -100,7 +102,7 @@ def main(argv=None) -> int:
         if d is None or not (d / "runs").is_dir():
             print(f"cellguard scenarios report: no run folder {d or '(none under runs/)'}", file=sys.stderr)
             return 2
-        from cellguard.tools.scenarios.report import write_report
+        from cellguard.tools.scenarios.report import write_report   # local: as in run_selection
 
         if args.reevaluate:
             for t in (d / "runs").glob("*/*/truth.json"):

@@ -32,9 +32,14 @@ Units: seconds, metres; speed as a fraction of the program at 100 % override.
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
+
+from cellguard_mocap.motion import ArmScript
+from cellguard.tools.scenarios.plan import Program, capsule_workspace
 
 D_STOP_M = 0.06
 
@@ -66,7 +71,7 @@ class _Separation:
     time ``t`` (metres), memoised on the grid."""
 
     def __init__(self, trajectory, script):
-        from cellguard.tools.scenarios.plan import capsule_workspace
+        # local: the workspace (fcl, numba kernels) costs 0.4 s at import; a suite is checked without it
         from cellguard.core.workspace import HumanSegment
 
         self._ws = capsule_workspace()
@@ -146,12 +151,6 @@ def oracle(script, trajectory, *, phase_at_start_s: float, window_s: float,
 def oracle_for_run(run_dir, *, limits: OracleLimits = OracleLimits()) -> dict | None:
     """The oracle of the scenario a run folder holds (its script, program, phase and window),
     cached in the scenario's folder as ``oracle.json``; None when the run has no truth."""
-    import json
-    from pathlib import Path
-
-    from cellguard_mocap.motion import ArmScript
-    from cellguard.tools.scenarios.plan import Program
-
     run_dir = Path(run_dir)
     cache = run_dir.parent / "oracle.json"
     try:

@@ -37,6 +37,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from cellguard_mocap.motion import ArmScript
+
 PARTS = {
     "base_column": ("base_link", "link_1"),
     "upper_arm": ("link_2",),
@@ -66,6 +68,7 @@ class Program:
 
 @lru_cache(maxsize=8)
 def _trajectory(fraction: float):
+    # local: the emulator's trajectory (scipy) costs 0.8 s at import; a suite is checked without it
     from cellguard_emulator.trajectory import PickPlaceTrajectory
 
     return PickPlaceTrajectory(program_speed_fraction=fraction)
@@ -73,6 +76,7 @@ def _trajectory(fraction: float):
 
 @lru_cache(maxsize=2)
 def capsule_workspace():
+    # local: the robot model and workspace (fcl, numba kernels) cost 0.4 s at import; a suite is checked without them
     from cellguard.core.robot_model import load_robot_model
     from cellguard.core.workspace import Workspace
 
@@ -123,6 +127,7 @@ def meeting_phase(program: Program, joint1_rad: float) -> float:
 
 
 def _arm_segments(tip: np.ndarray, reach_dir: np.ndarray, arm: dict):
+    # local: as capsule_workspace
     from cellguard.core.workspace import HumanSegment
 
     wrist = tip - reach_dir * arm["hand_length_m"]
@@ -239,8 +244,6 @@ def plan_approach(*, part: str, direction: str, hand_speed_mps: float, program: 
         {"label": "away", "hold_s": away_s},
     ]
     script = {"start_m": far.tolist(), "reach_dir": d.tolist(), "moves": moves, "arm": dict(arm)}
-    from cellguard_mocap.motion import ArmScript
-
     compiled = ArmScript.from_dict(script)
     arrival = compiled.events()["approach"][1]
     info = {"part": part, "direction": direction, "meet_tau_s": tau, "lead_s": round(lead_s, 3),

@@ -15,6 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
+from cellguard.tools.scenarios.oracle import oracle_for_run
+from cellguard.tools.scenarios.truth import evaluate_run
+
 TABLE_COLUMNS = ("contact", "min_separation_m", "stop_distance_m", "cycle_time_lost")
 ISO_LAW = "iso15066"
 LOOKAHEAD_LAW = "lasota_lookahead"
@@ -31,8 +34,6 @@ def run_dirs(out_dir: str | os.PathLike):
 
 def collect(out_dir: str | os.PathLike, *, evaluate: bool = True, log=print) -> dict:
     """{"scenarios": {name: {"info": scenario, "laws": {law: truth}}}, "laws": [...]}"""
-    from cellguard.tools.scenarios.truth import evaluate_run
-
     scenarios: dict = {}
     laws: list[str] = []
     for d in run_dirs(out_dir):
@@ -58,8 +59,6 @@ def collect(out_dir: str | os.PathLike, *, evaluate: bool = True, log=print) -> 
         if run["law"] not in laws:
             laws.append(run["law"])
     if evaluate:
-        from cellguard.tools.scenarios.oracle import oracle_for_run
-
         for name, entry in scenarios.items():
             for law in entry["laws"]:
                 res = oracle_for_run(Path(out_dir) / "runs" / name / law)
@@ -244,10 +243,10 @@ def markdown(data: dict, meta: dict | None = None) -> str:
 
 
 def plot_scenario(out_dir: Path, name: str, entry: dict, laws: list[str]) -> str | None:
-    import matplotlib
+    import matplotlib   # local: matplotlib (with pyplot) costs 0.45 s at import; only --plots needs it
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt   # local: must follow matplotlib.use("Agg")
 
     fig, axes = plt.subplots(3, 1, figsize=(9, 7.5), sharex=True)
     any_line = False

@@ -33,8 +33,14 @@ from pathlib import Path
 
 import numpy as np
 
+from cellguard.runtime.bus import open_session
+from cellguard.runtime.config import BusSettings, ConfigError, load_settings
+from cellguard.runtime.streams import key
 from cellguard.telemetry.recording_files import segments
-from cellguard_mocap.motion import ArmScript
+from cellguard.v1 import messages_pb2 as pb
+from cellguard_governor.settings import GovernorSettings
+from cellguard_mocap.motion import DEFAULT_ARM, ArmScript
+from cellguard_mocap.scripted import write_start_file
 from cellguard.tools.scenarios.plan import Program, plan_approach
 from cellguard.tools.scenarios.suite import Scenario, Suite, portable_path
 
@@ -65,11 +71,6 @@ def _mocap_exe() -> list[str]:
 
 def law_available(section: dict) -> tuple[bool, str]:
     """Whether this build's governor accepts a law's settings section (and why not)."""
-    try:
-        from cellguard.runtime.config import ConfigError, load_settings
-        from cellguard_governor.settings import GovernorSettings
-    except ImportError as exc:
-        return False, f"governor not importable: {exc}"
     try:
         load_settings("governor", GovernorSettings, file_data={"governor": dict(section)}, env={})
     except (ConfigError, TypeError, ValueError) as exc:
@@ -187,8 +188,6 @@ def prepare(scenario: Scenario, suite: Suite, start_file: str) -> Prepared:
     program = Program(scenario.program_speed_fraction)
     human = dict(suite.human)
     arm = human.pop("arm", None) or {}
-    from cellguard_mocap.motion import DEFAULT_ARM
-
     arm = {**DEFAULT_ARM, **arm}
     if scenario.kind == "approach":
         kw = {k: human[k] for k in ("start_distance_m", "accel_mps2", "hold_s", "withdraw_speed_mps", "walk_in_m",
@@ -241,8 +240,6 @@ class _Joints:
         self.governor_health = None
 
     def on_health(self, sample):
-        from cellguard.v1 import messages_pb2 as pb
-
         msg = pb.Health()
         try:
             msg.ParseFromString(sample.payload.to_bytes())
@@ -252,8 +249,6 @@ class _Joints:
             self.governor_health = (msg.state, msg.reason)
 
     def on_sample(self, sample):
-        from cellguard.v1 import messages_pb2 as pb
-
         msg = pb.JointSample()
         try:
             msg.ParseFromString(sample.payload.to_bytes())
@@ -358,8 +353,6 @@ def _run_once(scenario: Scenario, suite: Suite, law: str, out_dir: str | os.Path
                                     wait_s=float(run_cfg["robot_wait_s"]))
         if any(p.poll() is not None for p in extra_procs):
             raise RuntimeError("the second mocap sensor exited before the scenario started")
-        from cellguard_mocap.scripted import write_start_file
-
         write_start_file(start_file, t0_ns)
         record.update(script_start_ns=t0_ns, sync=sync, startup_s=time.monotonic() - t_launch)
         log(f"  {scenario.name} [{law}]: script starts in {(t0_ns - time.time_ns()) * 1e-9:.2f} s "
@@ -447,10 +440,6 @@ def _alive(pid: int) -> bool:
 
 
 def _connect(endpoint: str, proc: subprocess.Popen, *, timeout_s: float):
-    from cellguard.runtime.bus import open_session
-    from cellguard.runtime.config import BusSettings
-    from cellguard.runtime.streams import key
-
     bus = BusSettings(mode="peer", connect=(endpoint,))
     joints = _Joints()
     deadline = time.monotonic() + timeout_s
@@ -472,8 +461,6 @@ def _connect(endpoint: str, proc: subprocess.Popen, *, timeout_s: float):
 
 
 def _reset_governor(joints) -> str:
-    from cellguard.v1 import messages_pb2 as pb
-
     try:
         for reply in joints.session.get(joints.reset_key, timeout=2.0):
             if reply.ok is not None:

@@ -41,6 +41,10 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import yaml
+
+from cellguard.tools.scenarios.plan import DIRECTIONS, PARTS
+
 SUITES_DIR = Path(__file__).resolve().parent / "suites"
 DEFAULT_SUITE = SUITES_DIR / "default.yaml"
 CI_SUITE = SUITES_DIR / "ci.yaml"
@@ -130,8 +134,6 @@ class Suite:
 def _read(path: Path):
     text = path.read_text(encoding="utf-8")
     if path.suffix.lower() in (".yaml", ".yml"):
-        import yaml
-
         try:
             return yaml.safe_load(text)
         except yaml.YAMLError as exc:
@@ -221,8 +223,6 @@ def load_suite(path: str | os.PathLike | None = None) -> Suite:
 
 
 def _scenario(f: dict, where: str, laws: dict) -> Scenario:
-    from cellguard.tools.scenarios.plan import DIRECTIONS, PARTS
-
     kind = f.get("kind", "approach")
     if kind not in KINDS:
         raise SuiteError(f"{where} ({f['name']}): kind {kind!r}; valid: {', '.join(KINDS)}")

@@ -58,6 +58,9 @@ from pathlib import Path
 import numpy as np
 
 from cellguard_mocap.motion import ArmScript
+from cellguard.tools.report import iter_recording
+from cellguard.tools.scenarios.plan import Program
+from cellguard.tools.scenarios.runner import ProgramClock
 
 REFERENCE_DIR = Path(__file__).resolve().parents[4].parent / "shared" / "reference" / "abb_irb120_support"
 REFERENCE_URDF = "irb120_3_58.urdf"
@@ -77,6 +80,7 @@ def reference_urdf() -> Path | None:
 @lru_cache(maxsize=2)
 def truth_workspaces(prefer_cad: bool = True):
     """(capsule Workspace, CAD Workspace or None, geometry description)."""
+    # local: the robot model and workspace (fcl, numba kernels) cost 0.4 s at import; a suite is checked without them
     from cellguard.core.robot_model import load_robot_model
     from cellguard.core.workspace import Workspace
 
@@ -90,8 +94,6 @@ def truth_workspaces(prefer_cad: bool = True):
 
 def read_recording(path: str) -> dict:
     """The streams the evaluation needs, as arrays (times: CLOCK_REALTIME ns)."""
-    from cellguard.tools.report import iter_recording
-
     joints, act, cmd, sep, human = [], [], [], [], []
     for stream, _topic, msg, _log in iter_recording(path, {"joints/raw", "actuation", "speed_cmd", "separation",
                                                            "human"}):
@@ -138,6 +140,7 @@ def read_recording(path: str) -> dict:
 
 
 def _segments(script: ArmScript, t_s: float):
+    # local: as truth_workspaces
     from cellguard.core.workspace import HumanSegment
 
     return [HumanSegment(n, a, b, r) for n, a, b, r in script.segments_at(t_s)]
@@ -158,7 +161,7 @@ def received_on_time(t_s: np.ndarray) -> np.ndarray:
 
 def _derivatives(t_s: np.ndarray, p: np.ndarray):
     """Tool speed, tangential acceleration and jerk magnitude on a uniform grid."""
-    from scipy.signal import savgol_filter
+    from scipy.signal import savgol_filter   # local: scipy.signal costs 1.1 s at import; only an evaluation needs it
 
     if len(t_s) < 9:
         z = np.zeros(len(t_s))
@@ -324,9 +327,6 @@ def evaluate_run(run_dir: str | os.PathLike, *, prefer_cad: bool = True) -> dict
             moving = np.flatnonzero((tj > t_leave) & ~still_step)
             out["time_to_resume_s"] = float(tj[moving[0]] - t_leave) if moving.size else None
     # ---- cycle time lost: program progress in the window
-    from cellguard.tools.scenarios.plan import Program
-    from cellguard.tools.scenarios.runner import ProgramClock
-
     clock = ProgramClock(Program(run["scenario"]["program_speed_fraction"]))
     prog_t, prog_u, prog_tau = [], [], []
     for t, qi in zip(tj, q):
