@@ -8,6 +8,7 @@
 - the services are independent of each other.
 """
 
+import ast
 import os
 import subprocess
 import sys
@@ -52,3 +53,48 @@ def test_the_old_service_docs_command_still_checks_the_readmes():
     proc = subprocess.run([sys.executable, "-m", "cellguard.service_docs"], capture_output=True, text=True,
                           timeout=120, cwd=REPO, env={**os.environ, "CELLGUARD_NO_NUMBA": "1"})
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def _unexplained_local_imports(source: str) -> list[int]:
+    """Line numbers of the imports inside a function that give no reason: an import is explained
+    by a ``local:`` comment on its line, on the comment line right above it, or on the first
+    import of the run of imports it belongs to (one comment for a group)."""
+    lines = source.splitlines()
+    explained: set[int] = set()
+    for i, line in enumerate(lines, start=1):
+        above = lines[i - 2].strip() if i > 1 else ""
+        if "# local:" in line or (above.startswith("#") and "local:" in above):
+            explained.add(i)
+        elif (i - 1) in explained and line.strip().startswith(("import ", "from ")):
+            explained.add(i)   # the same group
+    bad = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            for sub in ast.walk(node):
+                if isinstance(sub, (ast.Import, ast.ImportFrom)) and sub.lineno not in explained:
+                    bad.append(sub.lineno)
+    return sorted(set(bad))
+
+
+def test_function_local_imports_say_why():
+    """Imports at the top of a module show its place in the graph; one inside a function is
+    there only for start-up time (or an order a library imposes) and says so."""
+    found = {}
+    for path in sorted((REPO / "services").rglob("*.py")):
+        if path.name.endswith("_pb2.py"):
+            continue
+        bad = _unexplained_local_imports(path.read_text(encoding="utf-8"))
+        if bad:
+            found[str(path.relative_to(REPO))] = bad
+    assert not found, found
+
+
+def test_the_local_import_rule_tells_explained_from_unexplained():
+    source = ("def f():\n"
+              "    # local: costs 0.4 s at import\n"
+              "    import a\n"
+              "    import b\n"
+              "\n"
+              "    import c\n"
+              "    import d   # local: only --plots needs it\n")
+    assert _unexplained_local_imports(source) == [6]
