@@ -14,6 +14,8 @@ import subprocess
 import sys
 import tomllib
 
+from pyflakes import checker, messages
+
 from conftest import REPO, venv_bin
 
 CONFIG = REPO / "pyproject.toml"
@@ -98,3 +100,18 @@ def test_the_local_import_rule_tells_explained_from_unexplained():
               "    import c\n"
               "    import d   # local: only --plots needs it\n")
     assert _unexplained_local_imports(source) == [6]
+
+
+def test_no_undefined_names():
+    """pyflakes over the package: a name used and never bound (a parameter lost in a refactor)
+    fails here, not in the cell at start-up."""
+    undefined = (messages.UndefinedName, messages.UndefinedLocal, messages.UndefinedExport)
+    found = []
+    for path in sorted((REPO / "services").rglob("*.py")):
+        if path.name.endswith("_pb2.py"):
+            continue
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        for m in checker.Checker(tree, filename=str(path.relative_to(REPO))).messages:
+            if isinstance(m, undefined):
+                found.append(str(m))
+    assert not found, "\n".join(found)

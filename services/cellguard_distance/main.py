@@ -19,8 +19,6 @@ import sys
 import time
 from dataclasses import dataclass
 
-import numpy as np
-
 from cellguard.core.robot_model import load_robot_model
 from cellguard.core.warmup import warm_up_workspace
 from cellguard.core.workspace import HumanSegment, InvalidInput, Workspace

@@ -60,7 +60,7 @@ def run_tracker(bus, settings, *, process=None) -> None:
             body_map.check_offered(offered)
         except BodyMapError as exc:
             raise SourceError(f"{settings.source}: {exc}") from None
-        _serve(bus, settings, builder, backend)
+        _serve(bus, settings, builder, backend, process)
     finally:
         backend.close()
 
@@ -108,7 +108,7 @@ class FrameHandler:
             return 0
 
 
-def _serve(bus, settings, builder: PoseBuilder, backend) -> None:
+def _serve(bus, settings, builder: PoseBuilder, backend, process) -> None:
     source_id = settings.source_id or f"mocap/{settings.source}"
     with ServiceRuntime("mocap", bus, settings, process=process, source_id=source_id) as rt:
         pub = rt.publisher("human")
