@@ -5,6 +5,7 @@ offer a mapped rigid body stops the service at start, naming why (it never publi
 import json
 import os
 import shutil
+import signal
 import subprocess
 import time
 from pathlib import Path
@@ -114,3 +115,45 @@ def test_vrpn_trackers_from_the_vrpn_projects_own_server_reach_the_adapter(tmp_p
     finally:
         srv.terminate()
         srv.wait(10)
+
+
+SCHED_FIFO = 1
+
+
+def _policies(pid: int) -> dict[str, int]:
+    """{thread name (tid): scheduling policy} of every thread of a process (/proc stat field 41)."""
+    out = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            comm = (task / "comm").read_text().strip()
+            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+        except (FileNotFoundError, ProcessLookupError):
+            continue                       # the thread ended meanwhile
+        out[f"{comm} ({task.name})"] = int(fields[38])
+    return out
+
+
+def test_the_tracker_reader_thread_runs_at_the_services_rt_priority(tmp_path):
+    """The tracker library's reader is started before the service runtime (a bad body map is
+    refused before anything is published); --rt-priority reaches it too, and every other thread."""
+    if os.geteuid() != 0:
+        pytest.skip("SCHED_FIFO needs root or CAP_SYS_NICE here")
+    cfg = tmp_path / "cell.json5"
+    cfg.write_text(json.dumps({"mocap": {"source": "mock", "body_map": body_map(), "tracker_wait_s": 2.0,
+                                         "tracker_options": {"rigid_bodies": mock_rigid_bodies(), "frequency": "100"}}}))
+    proc = subprocess.Popen([venv_bin("cellguard-mocap"), "-e", f"tcp/127.0.0.1:{free_port()}", "-c", str(cfg),
+                             "--rt-priority", "3"], stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and proc.poll() is None:
+            if SCHED_FIFO in _policies(proc.pid).values():
+                break                      # the runtime has applied --rt-priority
+            time.sleep(0.2)
+        time.sleep(1.0)                    # its own threads started, the reader's frames flowing
+        assert proc.poll() is None, proc.stderr.read()
+        policies = _policies(proc.pid)
+        assert len(policies) > 2, policies
+        assert {name: p for name, p in policies.items() if p != SCHED_FIFO} == {}, policies
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(30)

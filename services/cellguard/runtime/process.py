@@ -68,7 +68,9 @@ CONFIG_ERROR_EXIT = 2
 
 
 def apply_rt_priority(priority: int, log: logging.Logger) -> bool:
-    """SCHED_FIFO at ``priority`` for this process (and the threads it starts later).
+    """SCHED_FIFO at ``priority`` for every thread of this process: those it has already (a
+    tracker library's reader, started before the runtime so that a bad body map is refused
+    first) and those it starts later (they inherit it).
 
     Asked for and refused, the service does not start (exit 2): the latency bench/results/README.md reports
     was measured with SCHED_FIFO, and a loop silently running without it is not what was
@@ -76,8 +78,14 @@ def apply_rt_priority(priority: int, log: logging.Logger) -> bool:
     ``ulimits: rtprio``) or CAP_SYS_NICE."""
     if priority <= 0:
         return False
+    param = os.sched_param(priority)
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        os.sched_setscheduler(0, os.SCHED_FIFO, param)
+        for tid in _thread_ids():
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+            except ProcessLookupError:
+                pass                           # the thread ended meanwhile
     except OSError as exc:
         soft, hard = resource.getrlimit(resource.RLIMIT_RTPRIO)
         log.error("cannot run with SCHED_FIFO priority %d (%s; RLIMIT_RTPRIO %s/%s): not starting. "
@@ -86,6 +94,14 @@ def apply_rt_priority(priority: int, log: logging.Logger) -> bool:
         raise SystemExit(CONFIG_ERROR_EXIT) from None
     log.info("running with SCHED_FIFO priority %d", priority)
     return True
+
+
+def _thread_ids() -> list[int]:
+    """The kernel ids of this process's threads (Linux: /proc/self/task)."""
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return []
 
 
 def freeze_startup_heap() -> int:
