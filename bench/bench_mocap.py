@@ -7,7 +7,10 @@
    in the callback of the ``natnet`` package, or right after libmotioncapture's
    ``waitForNextFrame`` returns) to the HumanPose published. Both NatNet decoders. The library's
    own decode (before its callback) is measured apart for the ``natnet`` package (CPU per frame).
-   Target p99 <= 0.1 ms.
+   Target p99 <= 0.1 ms. Twice: at normal priority in this process (``adapter_ms``), and as
+   deploy/systemd runs the service, ``--rt-priority 10`` (SCHED_FIFO for every thread of the
+   process, the library's reader included), in a process of its own (``adapter_rt_ms``; as
+   root, else it says why not).
 2. ``distance``: one distance cycle with 2 people x 9 segments (18 capsules) on the reduced
    CAD (reference visual meshes simplified with a proven bound), against the single arm (2
    capsules) on the same robot poses. Target p99 <= 0.3 ms.
@@ -64,11 +67,11 @@ def _server(rate_hz: float, seconds: float):
     return proc, group, port, command_port
 
 
-def adapter(decoder: str, *, rate_hz: float = 360.0, seconds: float = 10.0) -> dict:
+def adapter(decoder: str, *, rate_hz: float = 360.0, seconds: float = 10.0, rt_priority: int = 0) -> dict:
     sys.path.insert(0, str(TESTS))
     from natnet_server import body_map
 
-    from cellguard.runtime.config import BusSettings
+    from cellguard.runtime.config import BusSettings, ProcessSettings
     from cellguard.runtime.messages import Stamper
     from cellguard.runtime.service import ServiceRuntime
     from cellguard_mocap.main import MocapSettings
@@ -84,7 +87,7 @@ def adapter(decoder: str, *, rate_hz: float = 360.0, seconds: float = 10.0) -> d
     try:
         backend.connect()
         with ServiceRuntime("mocap", BusSettings(cell="bench-mocap"), settings, source_id="mocap/bench",
-                            install_signals=False) as rt:
+                            process=ProcessSettings(rt_priority=rt_priority), install_signals=False) as rt:
             handler = FrameHandler(rt, settings, builder, rt.publisher("human"), Stamper("mocap/bench"))
 
             def sink(frame):
@@ -101,7 +104,26 @@ def adapter(decoder: str, *, rate_hz: float = 360.0, seconds: float = 10.0) -> d
     out = _stats_ms(costs_ms[int(rate_hz * 0.5):])     # the first half second warms up
     out["frames_expected"] = int(rate_hz * (seconds - 0.5))
     out["rate_hz"] = rate_hz
+    out["rt_priority"] = rt_priority
     return out
+
+
+RT_PRIORITY = 10                     # deploy/systemd's --rt-priority for the loop's services
+
+
+def adapter_rt(decoder: str, *, seconds: float) -> dict:
+    """``adapter`` at SCHED_FIFO RT_PRIORITY, in a process of its own (the priority stays with
+    the process that set it)."""
+    import os
+
+    if os.geteuid() != 0:
+        return {"skipped": "SCHED_FIFO needs root (or CAP_SYS_NICE) here"}
+    proc = subprocess.run([sys.executable, "-m", "bench.bench_mocap", "--adapter-only", decoder,
+                           "--seconds", str(seconds), "--rt-priority", str(RT_PRIORITY)],
+                          capture_output=True, text=True, cwd=str(REPO), timeout=seconds + 120)
+    if proc.returncode != 0:
+        return {"skipped": f"the adapter run exited {proc.returncode}: {proc.stderr[-500:]}"}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def natnet_decode_cpu_ms(n: int = 2000) -> float:
@@ -229,6 +251,8 @@ def run(out_dir: str | Path = RESULTS_DIR, *, seconds: float = 10.0, cycles: int
     def save():                                   # after each part: a long part cut short keeps the rest
         met = {f"adapter_{d}_p99": r.get("p99", 1e9) <= TARGET_ADAPTER_P99_MS
                for d, r in report.get("adapter_ms", {}).items()}
+        met.update({f"adapter_rt_{d}_p99": r.get("p99", 1e9) <= TARGET_ADAPTER_P99_MS
+                    for d, r in report.get("adapter_rt_ms", {}).items() if "skipped" not in r})
         if "two_people_9_segments" in report.get("distance_ms", {}):
             met["distance_p99"] = report["distance_ms"]["two_people_9_segments"]["p99"] <= TARGET_DISTANCE_P99_MS
         report["targets_met"] = met
@@ -236,6 +260,7 @@ def run(out_dir: str | Path = RESULTS_DIR, *, seconds: float = 10.0, cycles: int
 
     if "adapter" in parts:
         report["adapter_ms"] = {d: adapter(d, seconds=seconds) for d in ("natnet", "motioncapture")}
+        report["adapter_rt_ms"] = {d: adapter_rt(d, seconds=seconds) for d in ("natnet", "motioncapture")}
         report["natnet_package_decode_cpu_ms_per_frame"] = natnet_decode_cpu_ms()
         save()
     if "distance" in parts:
@@ -253,7 +278,12 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--cycles", type=int, default=2000)
     ap.add_argument("--parts", default="adapter,distance,loop", help="adapter, distance, loop (comma-separated)")
+    ap.add_argument("--adapter-only", metavar="DECODER", help="only the adapter with this decoder, its JSON on stdout")
+    ap.add_argument("--rt-priority", type=int, default=0, help="with --adapter-only: SCHED_FIFO at this priority")
     args = ap.parse_args(argv)
+    if args.adapter_only:
+        print(json.dumps(adapter(args.adapter_only, seconds=args.seconds, rt_priority=args.rt_priority)))
+        return 0
     run(seconds=args.seconds, cycles=args.cycles, parts=tuple(args.parts.split(",")))
     return 0
 
