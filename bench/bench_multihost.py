@@ -90,18 +90,27 @@ def run_layout(out_dir: Path, *, single_host: bool, duration_s: float) -> dict:
     return {"total": total, "hops": hops, "stops_while_recording": stops, "recorded_s": duration_s}
 
 
-def run(results_dir: str, *, duration_s: float | None = None, rounds: int | None = None) -> dict:
+def skipped_without_namespaces(out_path: Path, name: str) -> dict | None:
+    """Where this machine cannot make network namespaces or has no zenohd: ``{"skipped": why}``,
+    written to ``out_path`` and said; else None."""
     from netns import netns_unavailable, zenohd_unavailable
 
+    reason = netns_unavailable() or zenohd_unavailable()
+    if not reason:
+        return None
+    result = {"skipped": reason}
+    out_path.write_text(json.dumps(result, indent=2))
+    print(f"bench {name} skipped: {reason}")
+    return result
+
+
+def run(results_dir: str, *, duration_s: float | None = None, rounds: int | None = None) -> dict:
     duration_s = duration_s or float(os.environ.get("CELLGUARD_BENCH_MULTIHOST_S", "30"))
     rounds = rounds or int(os.environ.get("CELLGUARD_BENCH_MULTIHOST_ROUNDS", "2"))
     out_path = Path(results_dir) / "multihost.json"
-    reason = netns_unavailable() or zenohd_unavailable()
-    if reason:
-        result = {"skipped": reason}
-        out_path.write_text(json.dumps(result, indent=2))
-        print(f"bench multihost skipped: {reason}")
-        return result
+    skipped = skipped_without_namespaces(out_path, "multihost")
+    if skipped:
+        return skipped
     work = Path(tempfile.mkdtemp(prefix="cellguard-bench-multihost-"))
     per_round = []
     pooled = {"single": [], "multi": []}
