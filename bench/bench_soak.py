@@ -123,6 +123,16 @@ def flatness(samples: list[dict], warmup: int) -> dict:
     return out
 
 
+def p99_drift(windows: list[dict]) -> float | None:
+    """The last full window's p99 over the first's. A window is full with at least half the
+    samples of the fullest: the run's last few seconds make a window of their own (33 samples
+    after an hour), which is not a window to compare."""
+    if not windows:
+        return None
+    full = [w for w in windows if w["n"] >= 0.5 * max(x["n"] for x in windows)]
+    return full[-1]["p99_ms"] / full[0]["p99_ms"] if len(full) > 1 else None
+
+
 def latency_windows(recording: Path, window_s: float) -> list[dict]:
     from cellguard.telemetry.hops import sensing_to_actuation_ms
     from cellguard.tools.report import iter_recording
@@ -247,7 +257,7 @@ def run(out_dir: str | Path = RESULTS_DIR, *, soak_hours: float = 1.0, sample_s:
         "processes": flat,
         "samples": samples,
         "latency_windows": windows,
-        "p99_drift": (windows[-1]["p99_ms"] / windows[0]["p99_ms"]) if len(windows) > 1 else None,
+        "p99_drift": p99_drift(windows),
         "cellguard_args": " ".join(TUNED_ARGS if tuned else []) or "(none)",
         "sequences": seq,
         "counts": counts,
