@@ -128,10 +128,37 @@ def test_recorder_loses_nothing_of_a_known_count(tmp_path):
     assert sorted(log_after_stamp_ns)[len(log_after_stamp_ns) // 2] < 1_000_000
 
 
+def test_a_backlog_renews_the_queue_and_loses_nothing(tmp_path):
+    """A burst faster than the recorder writes leaves a backlog in its queue; once drained the
+    queue is renewed (queue_renewals in health: the memory the backlog grew is freed) and the
+    file still holds every sample exactly once."""
+    import zenoh
+
+    from cellguard.runtime.messages import Stamper
+    from cellguard.tools.report import iter_recording
+    from cellguard.runtime.streams import encoding_for
+    from cellguard.v1 import messages_pb2 as pb
+    from cellguard_recorder.main import RENEW_AFTER_BACKLOG
+
+    n = 8 * RENEW_AFTER_BACKLOG
+    with running_recorder(tmp_path) as (session, watch):
+        pub = session.declare_publisher(PREFIX + "human", encoding=zenoh.Encoding(encoding_for(pb.HumanPose)),
+                                        congestion_control=zenoh.CongestionControl.BLOCK)
+        st = Stamper("test")
+        pose = pb.HumanPose(person_id="p", segments=[pb.Segment(name="forearm", radius_m=0.05)] * 4)
+        for _ in range(n):
+            pub.put(st.stamp(pose).SerializeToString())
+        health = watch.wait_for("recorder", lambda h: h.counters.get("queue_renewals", 0) >= 1, timeout_s=30)
+        assert health.counters["queue_peak"] >= RENEW_AFTER_BACKLOG
+        pub.undeclare()
+    seqs = [msg.header.seq for _s, _t, msg, _ns in iter_recording(str(tmp_path / "recording.mcap"), streams={"human"})]
+    assert seqs == list(range(1, n + 1)), f"{len(seqs)} of {n}"
+
+
 def test_log_time_is_the_samples_zenoh_timestamp_else_now():
     import zenoh
 
-    from cellguard_recorder.main import _log_time_ns
+    from cellguard_recorder.sample_queue import log_time_ns as _log_time_ns
 
     conf = zenoh.Config()
     conf.insert_json5("scouting/multicast/enabled", "false")

@@ -8,7 +8,8 @@ and ``split_bytes``, old ones deleted by ``keep_days``/``keep_bytes``; ``<out>/r
 links to the newest (``segments.SegmentedRecording``, ``cellguard.telemetry.recording_files``). Samples
 wait in Zenoh's own FIFO (``QUEUE_CAPACITY`` deep, no Python on Zenoh's threads) and the main
 loop takes them in batches every ``POLL_PERIOD_S``; the largest batch is ``queue_peak`` in
-health. A message's log time is the router's timestamp of the sample (when it reached the
+health, and after a backlog the queue is renewed so the memory it grew is freed
+(``sample_queue.SampleQueue``; ``queue_renewals``). A message's log time is the router's timestamp of the sample (when it reached the
 bus), or the time it was taken from the queue when it carries none. Also writes
 ``workspace-<run>-<NNNN>.rrd`` (link ``workspace.rrd``): the posed robot, the arm capsules, the
 closest-point line coloured by the governor's state, and distance and override as time series
@@ -36,12 +37,13 @@ import threading
 import time
 from dataclasses import dataclass
 
-import zenoh
 
 from cellguard.runtime.config import ConfigError, ProcessSettings, parse_service_command_line
+from cellguard.runtime.process import release_freed_heap
 from cellguard.runtime.messages import decode
 from cellguard.runtime.service import ServiceRuntime
 from cellguard.runtime.streams import KEY_PREFIX, split_key
+from cellguard_recorder.sample_queue import SampleQueue
 from cellguard_recorder.segments import SegmentedRecording
 
 
@@ -83,8 +85,18 @@ class RecorderSettings:
 # samples is 7 min at 500 Hz, while the loop takes them every POLL_PERIOD_S.
 QUEUE_CAPACITY = 1 << 20
 POLL_PERIOD_S = 0.005
-BATCH_MAX = 20_000           # samples taken at once; between batches: flush, split, stop drain limit
+# Samples taken at once; between batches: flush, split, the stop drain's limit. Small enough
+# that a catch-up still flushes about every flush_period_s (~20,000 samples/s here) and that
+# one batch's objects do not spread over many allocator arenas: measured after a 190,000-sample
+# backlog, RSS +5 MB with 2,000 a batch, +22 MB with 20,000 (Python keeps an arena that still
+# holds one live object).
+BATCH_MAX = 2_000
 MIN_SPLIT_BYTES = 64 * 1024
+# A drain that took at least this many samples was a backlog (at 500 Hz a poll finds about
+# 20): once the queue is empty again it is renewed (``SampleQueue.renew``: Zenoh's channel
+# keeps the buffer a backlog grew) and the freed heap goes back to the system
+# (``release_freed_heap``), or the recorder stays as large as the backlog made it.
+RENEW_AFTER_BACKLOG = 5_000
 # After the stop drain: the files' summaries, the Rerun flush, the session's close (itself
 # bounded at EXIT_FORCE_AFTER_S). The whole stop stays under the unit's TimeoutStopSec.
 FINISH_BUDGET_S = 5.0
@@ -93,25 +105,6 @@ FINISH_BUDGET_S = 5.0
 def stop_deadline_s(settings: RecorderSettings) -> float:
     """How long after a stop request the recorder leaves at the latest (files recoverable then)."""
     return settings.stop_drain_s + FINISH_BUDGET_S
-
-
-def _count_left(sub, *, limit_s: float) -> int:
-    """How many samples are still queued (taken without recording; bounded in time, since
-    publishers may still be sending)."""
-    left = 0
-    until_s = time.monotonic() + limit_s
-    try:
-        while time.monotonic() < until_s and sub.try_recv() is not None:
-            left += 1
-    except Exception:  # noqa: BLE001 - the channel closed under us: nothing more to count
-        pass
-    return left
-
-
-def _log_time_ns(sample) -> int:
-    """The router's timestamp of the sample (Zenoh's HLC time since the UNIX epoch), else now."""
-    ts = sample.timestamp
-    return time.time_ns() if ts is None else ts.get_time_as_ntp64().as_nanos()
 
 
 def run(bus, settings: RecorderSettings, *, process: ProcessSettings | None = None, ready_event: threading.Event | None = None) -> dict:
@@ -140,8 +133,7 @@ def run(bus, settings: RecorderSettings, *, process: ProcessSettings | None = No
         configs_seen: set[str] = set()
         last_seq: dict[tuple[str, str], int] = {}   # (stream, source_id) -> newest sequence recorded
 
-        sub = rt.session.declare_subscriber(f"{KEY_PREFIX}/{bus.cell}/{bus.robot}/**",
-                                            zenoh.handlers.FifoChannel(QUEUE_CAPACITY))
+        queue = SampleQueue(rt.session, f"{KEY_PREFIX}/{bus.cell}/{bus.robot}/**", QUEUE_CAPACITY)
         rt.set_state("OK", f"recording to {files.path}")
         if ready_event is not None:
             ready_event.set()
@@ -150,10 +142,7 @@ def run(bus, settings: RecorderSettings, *, process: ProcessSettings | None = No
         want_configs = True
 
         def take() -> list:
-            batch = []
-            while len(batch) < BATCH_MAX and (sample := sub.try_recv()) is not None:
-                batch.append((str(sample.key_expr), sample.payload.to_bytes(), _log_time_ns(sample)))
-            return batch
+            return queue.take(BATCH_MAX)
 
         def record(batch) -> None:
             nonlocal want_configs
@@ -205,6 +194,13 @@ def run(bus, settings: RecorderSettings, *, process: ProcessSettings | None = No
                 rt.systemd.keepalive()       # a long catch-up is not a hung loop
                 if time.monotonic() >= until_s:
                     break
+            else:
+                if taken >= RENEW_AFTER_BACKLOG:
+                    # The queue is empty again: free what the backlog grew.
+                    queue.renew()
+                    release_freed_heap()
+                    rt.count("queue_renewals")
+                    rt.counters["queue_echoes_skipped"] = queue.echoes_skipped
             peak = max(peak, taken)
             rt.counters["queue_peak"] = peak
 
@@ -238,11 +234,11 @@ def run(bus, settings: RecorderSettings, *, process: ProcessSettings | None = No
             until_s = time.monotonic() + settings.stop_drain_s
             time.sleep(min(0.1, settings.stop_drain_s / 2))  # the last samples in flight
             drain(until_s)
-            left = _count_left(sub, limit_s=0.2)
+            left = queue.count_left(limit_s=0.2)
             if left:
                 rt.error("unrecorded_on_stop", f"recorder: {left} samples still queued after the stop drain "
                                                f"limit (stop_drain_s {settings.stop_drain_s} s) were not recorded")
-            sub.undeclare()
+            queue.close()
             files.close()
             if server is not None:
                 server.close()
