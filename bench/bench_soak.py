@@ -6,8 +6,9 @@ for ``--soak-hours`` (default 1; a day: ``--soak-hours 24``), with the recorder 
 recording every ``--split-s`` (default: a sixth of the run, at least 60 s). Measured:
 
 - every process of the cell: RSS and open file descriptors, sampled every ``--sample-s``
-  (60 s). Flat after warm-up (the first sixth of the run, at least 2 samples): the last sample
-  at most 5 % above the first after warm-up (RSS; descriptors: no more than at warm-up's end);
+  (60 s). Flat after warm-up (the first sixth of the run, at least 2 samples): RSS's median
+  over the last split_s at most 5 % above its median over the first split_s after warm-up
+  (``flatness`` says why a median over a cycle); descriptors no more than at warm-up's end;
 - the sensing-to-actuation latency per 5-minute window (``--window-s``), from the recording
   (``cellguard report``'s definition): no drift, the last window's p99 within 1.2x the first's.
   The machine is shared: beside each window's p99 are the load average (1 min, sampled every
@@ -107,20 +108,46 @@ def sample_processes(pid: int) -> dict[str, dict]:
     return out
 
 
-def flatness(samples: list[dict], warmup: int) -> dict:
-    """Per process: RSS and descriptors at the end of warm-up and at the end, and whether flat."""
+def flatness(samples: list[dict], warmup: int, cycle_s: float) -> dict:
+    """Per process: RSS and descriptors after warm-up and at the end, and whether flat.
+
+    RSS is judged by its median over one cycle of ``cycle_s`` (the recorder's split): the
+    first cycle after warm-up against the last. The recorder's RSS is a sawtooth with its
+    segments (the MCAP writer keeps one chunk index per flushed chunk, for the file's summary,
+    until the segment is finished: about 3 MB per 10 minutes here), so a single sample against
+    another compares two points of that sawtooth (its trough after a split against its crest
+    before the next), not the memory's trend; a median over a whole cycle is the same for
+    every cycle unless memory grows, and one short burst does not move it. The single-sample
+    ratio is kept beside it (``rss_growth_last_sample``)."""
     out = {}
     names = set().union(*(s["processes"] for s in samples)) if samples else set()
     for name in sorted(names):
         series = [(s["t_s"], s["processes"][name]) for s in samples if name in s["processes"]]
         if len(series) <= warmup:
             continue
-        base, last = series[warmup][1], series[-1][1]
+        (t_base, base), (t_last, last) = series[warmup], series[-1]
+        first_cycle = [p["rss_kb"] for t, p in series[warmup:] if t < t_base + cycle_s]
+        last_cycle = [p["rss_kb"] for t, p in series[warmup:] if t > t_last - cycle_s]
+        median_first, median_last = float(np.median(first_cycle)), float(np.median(last_cycle))
+        growth = median_last / max(1.0, median_first)
         out[name] = {"rss_kb_after_warmup": base["rss_kb"], "rss_kb_last": last["rss_kb"],
-                     "rss_growth": last["rss_kb"] / max(1, base["rss_kb"]),
+                     "rss_growth_last_sample": last["rss_kb"] / max(1, base["rss_kb"]),
+                     "rss_kb_median_first_cycle": median_first, "rss_kb_median_last_cycle": median_last,
+                     "rss_growth": growth, "rss_kb_max": max(p["rss_kb"] for _, p in series[warmup:]),
                      "fds_after_warmup": base["fds"], "fds_last": last["fds"],
-                     "flat": last["rss_kb"] <= RSS_GROWTH_LIMIT * base["rss_kb"] and last["fds"] <= base["fds"]}
+                     "flat": growth <= RSS_GROWTH_LIMIT and last["fds"] <= base["fds"]}
     return out
+
+
+def reanalyse(path: str | Path) -> dict:
+    """A soak's JSON with its memory judged again from its samples (the recording is gone)."""
+    path = Path(path)
+    report = json.loads(path.read_text())
+    report["processes"] = flatness(report["samples"], report["warmup_samples"], report["split_s"])
+    flat = report["processes"]
+    report["targets_met"]["memory_and_fds_flat"] = bool(flat) and all(p["flat"] for p in flat.values())
+    path.write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
+    return report
 
 
 def p99_drift(windows: list[dict]) -> float | None:
@@ -248,7 +275,7 @@ def run(out_dir: str | Path = RESULTS_DIR, *, soak_hours: float = 1.0, sample_s:
             w.update(load_in(loads, w["start_wall_s"], w["start_wall_s"] + window_s))
         seq, recorder_counters = sequence_check(recording)
         counts = counts_exact(summary, seq, recorder_counters)
-    flat = flatness(samples, warmup)
+    flat = flatness(samples, warmup, split_s)
     expected_segments = int(np.ceil(duration_s / split_s))
     report = {
         "date": time.strftime("%Y-%m-%d"), "soak_hours": soak_hours, "sample_s": sample_s, "window_s": window_s,
@@ -288,7 +315,12 @@ def main(argv=None) -> int:
     ap.add_argument("--split-s", type=float, default=None)
     ap.add_argument("--untuned", action="store_true", help="normal scheduling, no CPU latency request")
     ap.add_argument("--out-dir", default=str(RESULTS_DIR))
+    ap.add_argument("--reanalyse", metavar="SOAK.json", help="judge the memory of an earlier soak's samples again")
     args = ap.parse_args(argv)
+    if args.reanalyse:
+        report = reanalyse(args.reanalyse)
+        print(json.dumps({"processes": report["processes"], "targets_met": report["targets_met"]}, indent=2))
+        return 0
     run(args.out_dir, soak_hours=args.soak_hours, sample_s=args.sample_s, window_s=args.window_s, split_s=args.split_s,
         tuned=not args.untuned)
     return 0
