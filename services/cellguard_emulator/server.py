@@ -275,6 +275,7 @@ class Emulator:
         self._commanded_percent = 0.0
         self._last_seq: int | None = None
         self._last_valid_s: float | None = None
+        self._last_valid_for_ms = 0
         self._first_connect_s: float | None = None
         self._scheduled: list[FaultSpec] = sorted(self.config.faults, key=lambda f: f.at_s)
         self._resume_count = 0
@@ -575,7 +576,13 @@ class Emulator:
                 if timing.expired(now):
                     timing.clear_deadline()
                     if self._state == EmulatorState.RUNNING:
-                        self._stop_robot(now, StopReason.TIMEOUT, "no valid speed frame within valid_for_ms")
+                        with self._lock:
+                            last_s, valid_ms = self._last_valid_s, self._last_valid_for_ms
+                        # The real time since that frame (the RAPID clocks above judged it):
+                        # shorter than its valid_for_ms is a stop the clocks made up.
+                        since = "none yet" if last_s is None else f"the last {(now - last_s) * 1e3:.1f} ms ago"
+                        self._stop_robot(now, StopReason.TIMEOUT, f"no valid speed frame within valid_for_ms "
+                                                                  f"({since}, valid for {valid_ms} ms)")
                     else:
                         self._resume_count = 0
                         self._resume_pending = False
@@ -618,6 +625,7 @@ class Emulator:
         with self._lock:
             self._last_seq = frame.seq
             self._last_valid_s = now
+            self._last_valid_for_ms = frame.valid_for_ms
             self._speed_valid += 1
         gap = self._timing.frame_valid(now, frame.valid_for_ms)
         if frame.mode == wire.MODE_STOP:

@@ -37,6 +37,7 @@ import threading
 import time
 from dataclasses import dataclass
 
+import zenoh
 
 from cellguard.runtime.config import ConfigError, ProcessSettings, parse_service_command_line
 from cellguard.runtime.process import release_freed_heap
@@ -87,9 +88,9 @@ QUEUE_CAPACITY = 1 << 20
 POLL_PERIOD_S = 0.005
 # Samples taken at once; between batches: flush, split, the stop drain's limit. Small enough
 # that a catch-up still flushes about every flush_period_s (~20,000 samples/s here) and that
-# one batch's objects do not spread over many allocator arenas: measured after a 190,000-sample
-# backlog, RSS +5 MB with 2,000 a batch, +22 MB with 20,000 (Python keeps an arena that still
-# holds one live object).
+# one batch's objects do not spread over many allocator arenas: measured after a backlog of
+# 190,000 samples (queue renewed), RSS +5 MB with 2,000 a batch, +22 MB with 20,000 (Python
+# keeps an arena while one object in it lives).
 BATCH_MAX = 2_000
 MIN_SPLIT_BYTES = 64 * 1024
 # A drain that took at least this many samples was a backlog (at 500 Hz a poll finds about
@@ -182,8 +183,9 @@ def run(bus, settings: RecorderSettings, *, process: ProcessSettings | None = No
                 if metrics is not None:
                     metrics.on_message(stream, msg)
 
-        def drain(until_s: float = float("inf")) -> None:
-            """Record what is queued, batch by batch, until the queue is empty or ``until_s``."""
+        def drain(until_s: float = float("inf"), *, renew: bool = True) -> None:
+            """Record what is queued, batch by batch, until the queue is empty or ``until_s``;
+            after a backlog (and ``renew``), renew the queue."""
             nonlocal peak
             taken = 0
             while batch := take():
@@ -195,12 +197,17 @@ def run(bus, settings: RecorderSettings, *, process: ProcessSettings | None = No
                 if time.monotonic() >= until_s:
                     break
             else:
-                if taken >= RENEW_AFTER_BACKLOG:
-                    # The queue is empty again: free what the backlog grew.
-                    queue.renew()
-                    release_freed_heap()
-                    rt.count("queue_renewals")
-                    rt.counters["queue_echoes_skipped"] = queue.echoes_skipped
+                if renew and taken >= RENEW_AFTER_BACKLOG:
+                    # The queue is empty again: free what the backlog grew. A fresh
+                    # subscriber that cannot be declared leaves the old one as it was.
+                    try:
+                        queue.renew()
+                    except zenoh.ZError as exc:
+                        rt.error("queue_renewal_failed", f"recorder: queue kept as it is after a backlog: {exc}")
+                    else:
+                        release_freed_heap()
+                        rt.count("queue_renewals")
+                        rt.counters["queue_echoes_skipped"] = queue.echoes_skipped
             peak = max(peak, taken)
             rt.counters["queue_peak"] = peak
 
@@ -233,7 +240,7 @@ def run(bus, settings: RecorderSettings, *, process: ProcessSettings | None = No
             # files are finished before systemd's stop timeout kills the process.
             until_s = time.monotonic() + settings.stop_drain_s
             time.sleep(min(0.1, settings.stop_drain_s / 2))  # the last samples in flight
-            drain(until_s)
+            drain(until_s, renew=False)    # on the way out: nothing to renew for
             left = queue.count_left(limit_s=0.2)
             if left:
                 rt.error("unrecorded_on_stop", f"recorder: {left} samples still queued after the stop drain "

@@ -76,10 +76,15 @@ class SampleQueue:
 
     def renew(self) -> int:
         """Replace the subscriber by a fresh one (its channel's buffer is freed). Returns how
-        many samples the old one still held (taken first by the next ``take``)."""
+        many samples the old one still held (taken first by the next ``take``). On a
+        ``zenoh.ZError`` (the session closing) the old subscriber is kept as it was."""
         fresh = self._declare()
         old = self.sub.handler
-        self.sub.undeclare()
+        try:
+            self.sub.undeclare()
+        except zenoh.ZError:
+            fresh.undeclare()              # the old one stays: every sample still taken once
+            raise
         self.sub = fresh
         tail = []
         until_s = time.monotonic() + OLD_TAIL_LIMIT_S
