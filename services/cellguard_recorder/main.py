@@ -9,8 +9,9 @@ links to the newest (``segments.SegmentedRecording``, ``cellguard.telemetry.reco
 wait in Zenoh's own FIFO (``QUEUE_CAPACITY`` deep, no Python on Zenoh's threads) and the main
 loop takes them in batches every ``POLL_PERIOD_S``; the largest batch is ``queue_peak`` in
 health, and after a backlog the queue is renewed so the memory it grew is freed
-(``sample_queue.SampleQueue``; ``queue_renewals``). A message's log time is the router's timestamp of the sample (when it reached the
-bus), or the time it was taken from the queue when it carries none. Also writes
+(``sample_queue.SampleQueue``; ``queue_renewals``). A message's log time is the router's
+timestamp of the sample (when it reached the bus), or the time it was taken from the queue
+when it carries none. Also writes
 ``workspace-<run>-<NNNN>.rrd`` (link ``workspace.rrd``): the posed robot, the arm capsules, the
 closest-point line coloured by the governor's state, and distance and override as time series
 (at ``rerun_rate_hz``). With ``metrics_port`` set, serves Prometheus metrics of the cell at

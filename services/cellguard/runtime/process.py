@@ -4,14 +4,15 @@ What a process asks of the machine before and while it serves, apart from the bu
 ``install_stop_handlers`` (SIGINT/SIGTERM request a stop, and the process leaves within a
 deadline), ``apply_rt_priority`` (SCHED_FIFO), ``request_cpu_latency`` and ``PerCpuLatency``
 (Linux PM QoS: how fast idle CPUs wake), ``freeze_startup_heap`` (no collection walks the
-start-up objects), ``release_freed_heap`` (freed heap back to the system after a burst). ``cellguard.runtime.service.ServiceRuntime`` applies them; the command line
+start-up objects), ``release_freed_heap`` (freed heap back to the system after a burst).
+``cellguard.runtime.service.ServiceRuntime`` applies them; the command line
 (``cellguard.runtime.config.parse_service_command_line``) installs the stop handlers first of all.
 """
 
 from __future__ import annotations
 
-import faulthandler
 import ctypes
+import faulthandler
 import functools
 import gc
 import logging
