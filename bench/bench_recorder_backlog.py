@@ -16,7 +16,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -24,6 +23,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+import psutil
+
+from bench.bench_loop import _free_port
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 PREFIX = "cellguard/@v1/cell1/irb120/"
@@ -41,11 +43,7 @@ VARIANTS = {
 
 
 def _rss_mb(pid: int) -> float:
-    with open(f"/proc/{pid}/status") as fh:
-        for line in fh:
-            if line.startswith("VmRSS"):
-                return int(line.split()[1]) / 1024
-    raise RuntimeError(f"no VmRSS for {pid}")
+    return psutil.Process(pid).memory_info().rss / (1 << 20)
 
 
 def _recorder(endpoint: str, out: str, overrides: dict) -> subprocess.Popen:
@@ -65,9 +63,7 @@ def one_run(overrides: dict, burst_s: float) -> dict:
     from cellguard.tools.report import recording_summary
     from cellguard.v1 import messages_pb2 as pb
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
     with tempfile.TemporaryDirectory(prefix="bench-backlog-") as out, \
             open_session(BusSettings(mode="router", listen=(endpoint,))) as router:
         rec = _recorder(endpoint, out, overrides)

@@ -232,7 +232,7 @@ def counts_exact(summary: dict, seq: dict, recorder_counters: dict) -> dict:
 
 def run(out_dir: str | Path = RESULTS_DIR, *, soak_hours: float = 1.0, sample_s: float = 60.0,
         window_s: float = 300.0, split_s: float | None = None, tuned: bool = True) -> dict:
-    from bench.bench_loop import TUNED_ARGS
+    from bench.bench_loop import TUNED_ARGS, _free_port
     from cellguard.tools.report import recording_summary
 
     duration_s = soak_hours * 3600.0
@@ -242,11 +242,7 @@ def run(out_dir: str | Path = RESULTS_DIR, *, soak_hours: float = 1.0, sample_s:
         tmp = Path(tmp)
         cfg = tmp / "soak.json5"
         cfg.write_text(json.dumps({"recorder": {"split_s": split_s}}))
-        import socket
-
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            listen = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+        listen = f"tcp/127.0.0.1:{_free_port()}"
         out = tmp / "run"
         cell = subprocess.Popen([str(Path(sys.executable).parent / "cellguard"), "up", "--duration", str(duration_s),
                                  "--out", str(out), "-c", str(cfg), "-l", listen, "--no-rerun",

@@ -9,23 +9,17 @@ import time
 import zenoh
 
 from conftest import free_port, open_router
+from cellguard.runtime.bus import open_session
+from cellguard.runtime.config import BusSettings
 
 KEY = "cellguard/@v1/cellq/robotq"
-
-
-def _client(endpoint: str):
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(conf)
 
 
 def test_renewing_under_traffic_takes_every_sample_once_in_order():
     from cellguard_recorder.sample_queue import SampleQueue
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with open_router(endpoint) as router, _client(endpoint) as client:
+    with open_router(endpoint) as router, open_session(BusSettings(mode="client", connect=(endpoint,))) as client:
         queue = SampleQueue(client, f"{KEY}/**", capacity=1 << 16)
         time.sleep(0.5)                               # the subscription has reached the router
         pub = router.declare_publisher(f"{KEY}/human", congestion_control=zenoh.CongestionControl.BLOCK)

@@ -143,9 +143,6 @@ def run(bus, settings: RecorderSettings, *, process: ProcessSettings | None = No
         last_config_query = 0.0
         want_configs = True
 
-        def take() -> list:
-            return queue.take(BATCH_MAX)
-
         def record(batch) -> None:
             nonlocal want_configs
             for topic, payload, log_ns in batch:
@@ -189,7 +186,7 @@ def run(bus, settings: RecorderSettings, *, process: ProcessSettings | None = No
             after a backlog (and ``renew``), renew the queue."""
             nonlocal peak
             taken = 0
-            while batch := take():
+            while batch := queue.take(BATCH_MAX):
                 taken += len(batch)
                 record(batch)
                 if files.tick():
@@ -207,7 +204,7 @@ def run(bus, settings: RecorderSettings, *, process: ProcessSettings | None = No
                         rt.error("queue_renewal_failed", f"recorder: queue kept as it is after a backlog: {exc}")
                     else:
                         release_freed_heap()
-                        rt.count("queue_renewals")
+                        rt.counters["queue_renewals"] = queue.renewals
                         rt.counters["queue_echoes_skipped"] = queue.echoes_skipped
             peak = max(peak, taken)
             rt.counters["queue_peak"] = peak
