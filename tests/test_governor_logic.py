@@ -601,3 +601,87 @@ def test_lookahead_extrapolates_the_measured_human_velocity(model, workspace):
     d_pred = workspace.min_distance(np.zeros(6), moved).distance_m
     assert c.distance_m < d0 - 0.05
     assert c.distance_m <= d_pred + 1e-9          # the prediction (less the step margin) covers 0.2 s of motion
+
+
+# ---------------------------------------------------------------- commands that cannot act yet
+INERT_LAW = dict(STOP_LAW, controller_reaction_min_s=0.3, accel_percent_per_s=math.inf,
+                 decel_percent_per_s=math.inf, restart_hold_s=0.0, restart_hysteresis_m=0.0)
+
+
+def test_command_inert_time_is_the_fastest_reaction_less_the_stop_s_own_path():
+    s = GovernorSettings(**INERT_LAW)
+    assert s.command_inert_s == pytest.approx(0.3 - (0.05 + 0.005 + 0.1))
+    assert GovernorSettings(**STOP_LAW).command_inert_s == 0.0           # unset: as before
+    with pytest.raises(ConfigError, match="needs protective_action stop"):
+        GovernorSettings(law="iso15066", controller_reaction_min_s=0.3)
+    with pytest.raises(ConfigError, match=r"must be within \[0, controller_reaction_s"):
+        GovernorSettings(**dict(INERT_LAW, controller_reaction_min_s=0.6))
+
+
+def test_a_raised_command_bounds_s_p_only_once_it_can_act(model):
+    """100 % sent at 1.4 m: at 1.0 m (S_p at rest 0.45 m, at full speed 1.31 m) the robot, at
+    rest, cannot act on it before a stop sent within 0.145 s would: it runs on at what the law
+    allows at 1.0 m. Once the 100 % can act, 1.0 m is short of S_p at full speed: stop. Without
+    controller_reaction_min_s the stop comes at once (the test above)."""
+    f = Feed(Governor(GovernorSettings(**INERT_LAW), model=model))
+    assert _feed_static(f, 1.40).override_percent == 100.0
+    t_sent = f.t
+    c = _feed_static(f, 1.0)
+    assert c.mode == pb.SpeedCommand.RUN and 0 < c.override_percent < 100, c.reason
+    while f.t - t_sent < int(0.140 * 1e9):
+        c = _feed_static(f, 1.0)
+        assert c.mode == pb.SpeedCommand.RUN, ((f.t - t_sent) / 1e9, c.reason)
+    for _ in range(2):
+        c = _feed_static(f, 1.0)
+    assert (f.t - t_sent) >= int(0.145 * 1e9)
+    assert (c.mode, c.state) == (pb.SpeedCommand.STOP, "STOP"), c.reason
+
+
+def test_a_moving_robot_short_of_s_p_stops_at_once(model):
+    """Nothing is relaxed for a robot that moves: short of S_p at its measured speed, stop."""
+    f = Feed(Governor(GovernorSettings(**INERT_LAW), model=model))
+    f.robot(np.zeros(6), np.array([0.0, 0.0, 0.0, 0.0, 0.0, 3.0]))
+    c = f.sep(0.40, link="link_6", robot_point=(0.3, 0, 0.6), human_point=(0.7, 0, 0.6))
+    assert (c.mode, c.state) == (pb.SpeedCommand.STOP, "STOP"), c.reason
+
+
+@pytest.mark.parametrize("inert", [False, True], ids=["unset", "0.3 s"])
+def test_a_person_withdrawing_releases_the_stop_earlier_by_the_inert_time(model, inert):
+    """The robot at rest, stopped with the person at 0.15 m; the person withdraws at 1 m/s. The
+    release needs S_p at rest (0.45 m) where the command will join the floor: 0.145 s x 1 m/s
+    before 0.45 m with controller_reaction_min_s 0.3 s, at 0.45 m without (the rate is
+    measured over 20 ms: steady well before 0.3 m)."""
+    law = INERT_LAW if inert else {k: v for k, v in INERT_LAW.items() if k != "controller_reaction_min_s"}
+    f = Feed(Governor(GovernorSettings(**law), model=model))
+    d = 0.15
+    for _ in range(10):
+        c = _feed_static(f, d)
+    assert c.mode == pb.SpeedCommand.STOP
+    while c.mode == pb.SpeedCommand.STOP and d < 1.0:
+        d += 1.0 * 0.005
+        c = _feed_static(f, d)
+    sp_rest = 2.0 * 0.205 + 0.04
+    expect = sp_rest - (0.145 if inert else 0.0)
+    assert c.mode == pb.SpeedCommand.RUN and c.override_percent > 0
+    assert expect - 0.006 <= d <= expect + 0.011, (d, expect)
+    # a person who comes back and stays short of S_p is stopped again (by the released command
+    # once it can act, if not at once by the law at the separation now)
+    for _ in range(40):                     # 0.2 s at 0.35 m
+        c = _feed_static(f, 0.35)
+    assert c.mode == pb.SpeedCommand.STOP
+
+
+def test_a_growing_separation_never_releases_a_robot_that_can_move_inside_s_p(model):
+    """The prediction (the separation grown over command_inert_s) judges only the commands sent
+    now: 100 % acting (sent 0.2 s before) and the person at 0.9 m moving off at 2 m/s, the
+    robot stays stopped until the separation itself reaches S_p at full speed (1.31 m)."""
+    f = Feed(Governor(GovernorSettings(**INERT_LAW), model=model))
+    for _ in range(40):                                   # 0.2 s at 100 %: it can act now
+        c = _feed_static(f, 1.40)
+    assert c.override_percent == 100.0
+    sp_full = 2.0 * (0.205 + 0.2) + 1.5 * (0.205 + 0.1) + 0.04
+    d = 0.90
+    while d < sp_full - 0.005:
+        c = _feed_static(f, d)
+        assert (c.mode, c.override_percent) == (pb.SpeedCommand.STOP, 0.0), (d, c.reason)
+        d += 2.0 * 0.005
