@@ -604,7 +604,7 @@ def test_lookahead_extrapolates_the_measured_human_velocity(model, workspace):
 
 
 # ---------------------------------------------------------------- commands that cannot act yet
-INERT_LAW = dict(STOP_LAW, controller_reaction_min_s=0.3, accel_percent_per_s=math.inf,
+INERT_LAW = dict(STOP_LAW, controller_reaction_min_s=0.3, require_controller_status=True, accel_percent_per_s=math.inf,
                  decel_percent_per_s=math.inf, restart_hold_s=0.0, restart_hysteresis_m=0.0)
 
 
@@ -614,6 +614,8 @@ def test_command_inert_time_is_the_fastest_reaction_less_the_stop_s_own_path():
     assert GovernorSettings(**STOP_LAW).command_inert_s == 0.0           # unset: as before
     with pytest.raises(ConfigError, match="needs protective_action stop"):
         GovernorSettings(law="iso15066", controller_reaction_min_s=0.3)
+    with pytest.raises(ConfigError, match="needs require_controller_status true"):
+        GovernorSettings(**dict(INERT_LAW, require_controller_status=False))
     with pytest.raises(ConfigError, match=r"must be within \[0, controller_reaction_s"):
         GovernorSettings(**dict(INERT_LAW, controller_reaction_min_s=0.6))
 

@@ -192,7 +192,7 @@ def test_commands_that_cannot_act_yet_never_keep_a_robot_that_can_move_inside_s_
     largest separation the person could have opened by the time it can act."""
     s = GovernorSettings(law="iso15066", protective_action="stop", stop_reaction_s=0.1, human_speed="fixed",
                          human_speed_mps=2.0, stop_time_s=0.2, stop_distance_m=0.15, controller_reaction_min_s=0.3,
-                         **kw)
+                         require_controller_status=True, **kw)
     gov = Governor(s, model=model)
     q = np.array([0.0, 0.3, 0.2, 0.0, 0.8, 0.0])
     qd = np.array(qd) if moving else np.zeros(6)

@@ -35,7 +35,7 @@ class GovernorSettings:
     # ---- the protective action: which reaction S_p (and the look-ahead horizon) is charged for
     protective_action: str = "override"  # override: a speed change's (controller_reaction_s) | stop: the protective stop's (stop_reaction_s), the override then only slows the robot
     stop_reaction_s: float = 0.1         # protective_action stop: from the stop command at the controller until the robot brakes (StopMove), s
-    controller_reaction_min_s: float = math.nan  # protective_action stop: the controller's fastest reaction to a speed change (IRB-120: 0.3 s; measure it); a command cannot move the robot before a stop sent within this less the stop's own path would act, so it bounds the robot's speed in S_p only from then on; NaN: from when it is sent, s
+    controller_reaction_min_s: float = math.nan  # protective_action stop and require_controller_status: the controller's fastest reaction to a speed change (IRB-120: 0.3 s; measure it); a command cannot move the robot before a stop sent within this less the stop's own path would act, so it bounds the robot's speed in S_p only from then on; NaN: from when it is sent, s
     # ---- the robot (per robot: stopping from full programmed speed)
     stop_time_s: float = 0.4          # T_s: the robot's stopping time from full programmed speed, s
     stop_distance_m: float = 0.25     # S_s: the robot's stopping distance from full programmed speed, m
@@ -108,6 +108,11 @@ class GovernorSettings:
                 raise ConfigError(f"controller_reaction_min_s {self.controller_reaction_min_s}: needs "
                                   f"protective_action stop (with the override as the protective action "
                                   f"every command bounds the robot's speed from when it is sent)")
+            if not self.require_controller_status:
+                raise ConfigError(f"controller_reaction_min_s {self.controller_reaction_min_s}: needs "
+                                  f"require_controller_status true (the modules in rapid/, whose resume gate "
+                                  f"restarts no faster than commanded; the modules as first released send no "
+                                  f"status and restart at the planner's old speed at once)")
             if not 0 <= self.controller_reaction_min_s <= self.controller_reaction_s:
                 raise ConfigError(f"controller_reaction_min_s {self.controller_reaction_min_s}: must be within "
                                   f"[0, controller_reaction_s = {self.controller_reaction_s}] s (NaN: unset)")
