@@ -40,13 +40,15 @@ command reaches the robot no sooner than the controller's fastest reaction to it
 now acts within transport + compute + ``stop_reaction_s``. So for ``command_inert_s`` (the
 difference) after it is sent a command cannot move the robot before a stop sent now would
 act, and it enters the in-flight floor of S_p's robot speed only then
-(``_DelayedWindowMax``). The command itself is judged by the law where the separation will be
-then (grown at its measured rate when it grows, never shrunk), and the stop goes out, as
-always, where the separation now is short of S_p at the speed the commands that can act
-allow; a robot at rest (fastest point under ``AT_REST_MPS``) with nothing but 0 able to act
-within the stop's reaction needs no stop, since it cannot move before a stop sent later
-would act. The effect: after a stop the robot may be released up to ``command_inert_s``
-earlier while the person withdraws, and a rising override counts once it can act. This
+(``_DelayedWindowMax``). The stop goes out, as always, where the separation now is short of
+S_p at the speed the commands that can act allow; but a robot at rest (fastest point under
+``AT_REST_MPS``) with nothing but 0 able to act within the stop's reaction needs no stop,
+since it cannot move before a stop sent later would act, and there a command is judged by
+the law where the separation will be when it joins the floor (grown at its measured rate
+when it grows, never shrunk; should it then be short, the stop finds the robot still at
+rest). Once the robot may move, commands are judged where the separation is. The effect:
+after a stop the robot may be released up to ``command_inert_s`` earlier while the person
+withdraws, and a rising override counts once it can act. This
 rests on the controller's resume gate (the RAPID modules in ``rapid/``: StartMove only once
 the planner can apply nothing above the commanded override), not on the modules as first
 released.
@@ -766,10 +768,14 @@ class Governor:
 
         gain_m = 0.0
         if self._inert_s > 0.0:
-            # the separation when a command sent now joins the floor: grown at its measured
-            # rate (at most the two bodies' speeds), never shrunk
-            gain_m = self._inert_s * min(max(rate_mps, 0.0), self._motion_bound_mps())
             may_move = inflight > 0.0 or robot.max_mps >= AT_REST_MPS
+            if not may_move:
+                # at rest, nothing able to act before a stop sent now would: a command is judged
+                # where the separation will be when it joins the floor, grown at its measured
+                # rate (at most the two bodies' speeds), never shrunk. Should it then be short,
+                # the stop finds the robot still at rest; once the robot may move, commands are
+                # judged where the separation is (a short one would stop a moving robot)
+                gain_m = self._inert_s * min(max(rate_mps, 0.0), self._motion_bound_mps())
             law_now = law_at
 
             def law_at(d, _now=law_now, _g=gain_m, _m=may_move):
