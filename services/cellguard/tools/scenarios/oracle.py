@@ -34,8 +34,8 @@ What "safe" means is ``constraint``:
   S_p(v) with v = ``robot_speed_full_mps`` x the speed fraction (the fastest point in any
   direction, as the laws charge it), the person still charged at v_h over T_r + T_s
   (``cellguard.core.iso15066``); a StopMove (the protective stop) may go out at any step. So
-  no law with those parameters and that speed term can keep much more than this, whatever
-  it predicts of the person.
+  a law with those parameters and that speed term keeps at best about this, whatever it
+  predicts of the person (greedy: the best found, as above).
 - ``sp_path``: the same with the robot's approach taken along its known program path, not
   as the fastest point's speed: while moving, the robot's path over the reaction and its
   braking (the speed fraction held for T_r, then braking at a constant rate over
