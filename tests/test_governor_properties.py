@@ -181,47 +181,6 @@ def test_iso15066_never_above_the_law(model, evs, kw, qd):
     drive(gov, evs, check=check, robot=(q, qd))
 
 
-@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(evs=st.lists(st.tuples(st.sampled_from(KINDS), st.floats(0.5, 20.0), st.floats(0.0, 2.0)), min_size=1,
-                    max_size=80), kw=comfort, moving=st.booleans(),
-       qd=st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6))
-def test_commands_that_cannot_act_yet_never_keep_a_robot_that_can_move_inside_s_p(model, evs, kw, moving, qd):
-    """controller_reaction_min_s: the stop goes out whenever the robot may move before a stop
-    sent now would act (a command older than command_inert_s is above 0, or the robot moves)
-    and the separation is short of S_p at that speed; no command is above the law at the
-    largest separation the person could have opened by the time it can act."""
-    s = GovernorSettings(law="iso15066", protective_action="stop", stop_reaction_s=0.1, human_speed="fixed",
-                         human_speed_mps=2.0, stop_time_s=0.2, stop_distance_m=0.15, controller_reaction_min_s=0.3,
-                         require_controller_status=True, **kw)
-    gov = Governor(s, model=model)
-    q = np.array([0.0, 0.3, 0.2, 0.0, 0.8, 0.0])
-    qd = np.array(qd) if moving else np.zeros(6)
-    history = []
-    li = model.chain.link_index("link_6")
-    window_ns, inert_ns = int(s.reaction_time_s * 1e9), int(s.command_inert_s * 1e9)
-    fastest = gov.motion.max_surface_speed_mps(q, qd)
-    bound_mps = 2.0 + s.robot_speed_full_mps
-
-    def check(cmd, kind, d):
-        if kind == "ok" and cmd.state != "FAULT":
-            rp = np.array([0.0, 0.0, 0.6])
-            n = np.array([max(d, 1e-3), 0, 0.6]) - rp
-            toward = max(0.0, float(gov.motion.point_velocity(q, qd, li, rp) @ (n / np.linalg.norm(n))))
-            now = gov.out_ns
-            can_act = max([f for (tt, f) in history if now - window_ns <= tt <= now - inert_ns] or [0.0])
-            law_now = iso_override(d, s.iso(), robot_speed_measured_mps=toward, inflight_fraction=can_act)[0]
-            if (can_act > 0.0 or fastest >= 0.01) and law_now == 0.0:
-                assert (cmd.override_percent, cmd.mode) == (0.0, STOP), cmd.reason
-            ceiling = iso_override(d + s.command_inert_s * bound_mps, s.iso(), robot_speed_measured_mps=toward,
-                                   inflight_fraction=can_act)[0]
-            assert cmd.override_percent <= 100 * ceiling + 1e-9
-        elif kind in FAULT_OF or kind == "gap":
-            assert cmd.override_percent == 0.0 and cmd.mode == STOP
-        history.append((gov.out_ns, cmd.override_percent / 100.0))
-
-    drive(gov, evs, check=check, robot=(q, qd))
-
-
 @pytest.mark.parametrize("fault", sorted(set(FAULT_OF) | {"gap"}))
 def test_each_fault_class_stops_within_one_cycle_from_full_speed(fault):
     """Running at 100 %, one bad input: the very next command is stop."""

@@ -35,24 +35,6 @@ over the ``speed_grace`` before that window + ``speed_tolerance_mps``; a violati
 ``speed_confirm_s`` stops at once with the latched fault ``override_not_applied``
 (``_speed_window``, ``_judge_speed``).
 
-Commands that cannot act yet (``controller_reaction_min_s``, with the protective stop). A speed
-command reaches the robot no sooner than the controller's fastest reaction to it; a stop sent
-now acts within transport + compute + ``stop_reaction_s``. So for ``command_inert_s`` (the
-difference) after it is sent a command cannot move the robot before a stop sent now would
-act, and it enters the in-flight floor of S_p's robot speed only then
-(``_DelayedWindowMax``). The stop goes out, as always, where the separation now is short of
-S_p at the speed the commands that can act allow; but a robot at rest (fastest point under
-``AT_REST_MPS``) with nothing but 0 able to act within the stop's reaction needs no stop,
-since it cannot move before a stop sent later would act, and there a command is judged by
-the law where the separation will be when it joins the floor (grown at its measured rate
-when it grows, never shrunk; should it then be short, the stop finds the robot still at
-rest). Once the robot may move, commands are judged where the separation is. The effect:
-after a stop the robot may be released up to ``command_inert_s`` earlier while the person
-withdraws, and a rising override counts once it can act. This
-rests on the controller's resume gate (the RAPID modules in ``rapid/``: StartMove only once
-the planner can apply nothing above the commanded override), not on the modules as first
-released.
-
 Gentle stops. A speed command acts on the robot only after the controller's reaction (300-500
 ms); a stop command acts at once (StopMove), as hard as the controller brakes. So that the
 stop finds the robot near rest, the anticipated deceleration looks ahead by that delay
@@ -86,7 +68,6 @@ STOP = pb.SpeedCommand.STOP
 RUN = pb.SpeedCommand.RUN
 STATES = ("INIT", "RUN", "SLOW", "STOP", "FAULT")
 EASE_STEPS = (0.0, 0.25, 0.5, 0.75, 1.0)   # fractions of the easing time sampled by the anticipation
-AT_REST_MPS = 0.01    # a robot slower than this moves 2 mm in S_p's 0.205 s: inside Z_r (0.01 m)
 
 
 class Fault(Exception):
@@ -153,26 +134,6 @@ class _WindowMax:
         while q and q[0][0] < t_ns - self.window_ns:
             q.popleft()
         return q[0][1] if q else 0.0
-
-
-class _DelayedWindowMax:
-    """Largest value added within [t - window, t - delay]: a value counts only ``delay_ns``
-    after it was added (a command that cannot act before then), and as long as ``_WindowMax``
-    keeps it from the time it was added. With delay 0 it is ``_WindowMax``."""
-
-    def __init__(self, window_ns: int, delay_ns: int):
-        self._inner = _WindowMax(window_ns)
-        self.delay_ns = delay_ns
-        self._young: deque = deque()
-
-    def add(self, t_ns: int, value: float) -> None:
-        self._young.append((t_ns, value))
-
-    def max(self, t_ns: int) -> float:
-        young = self._young
-        while young and young[0][0] <= t_ns - self.delay_ns:
-            self._inner.add(*young.popleft())
-        return self._inner.max(t_ns)
 
 
 class _InForceMax:
@@ -251,8 +212,7 @@ class Governor:
         self.holding = False
         self.clear_since_ns = 0
         self._d_hist: deque = deque(maxlen=32)
-        self._inflight = _DelayedWindowMax(int(s.reaction_time_s * 1e9), int(s.command_inert_s * 1e9))
-        self._inert_s = s.command_inert_s
+        self._inflight = _WindowMax(int(s.reaction_time_s * 1e9))
         # the controller's applied override (controller_status)
         self.status: pb.ControllerStatus | None = None
         self._commanded: deque = deque()     # (now_ns, override %) over controller_reaction_s
@@ -649,12 +609,11 @@ class Governor:
         d_used_m, v_h_mps = self._separation_used(d_meas_m, est, robot)
         cmd.measured_distance_m = d_meas_m
         cmd.distance_m = d_used_m
-        rate_mps = self._separation_rate(now_ns, d_meas_m)
-        law = self._law(d_used_m, robot, v_h_mps, rate_mps, now_ns)
+        law = self._law(d_used_m, robot.toward_mps, v_h_mps, now_ns)
         if self.is_iso:
             cmd.protective_distance_m = law.protective_distance_m
         cmd.law_override_percent = law.percent
-        out, reason, eased = self._comfort(law, d_used_m, rate_mps, now_ns)
+        out, reason, eased = self._comfort(law, d_used_m, d_meas_m, now_ns)
         self.started = True
         self.last_valid_ns = now_ns
         if self.latched:
@@ -735,75 +694,48 @@ class Governor:
         return ISO13855_K_REACH_MPS if d_m < ISO13855_SWITCH_M + ISO13855_K_WALK_MPS * horizon_s else ISO13855_K_WALK_MPS
 
     # 3. the law
-    def _law(self, d_used_m: float, robot: _RobotNow, v_h_mps: float, rate_mps: float, now_ns: int) -> _Law:
+    def _law(self, d_used_m: float, robot_toward_mps: float, v_h_mps: float, now_ns: int) -> _Law:
         """Step 3: the law's override at the separation used, and the law as a function of the
         separation for the comfort steps (``_Law``): lasota's alpha(d), or with iso15066 the
         largest override keeping the separation >= S_p."""
         if self.is_iso:
-            return self._iso_law(d_used_m, robot, v_h_mps, rate_mps, now_ns)
+            return self._iso_law(d_used_m, robot_toward_mps, v_h_mps, now_ns)
 
         def law_at(d, _p=self.lasota):
             return lasota_override_percent(d, _p)
         return _Law(lasota_override_percent(d_used_m, self.lasota), law_at, law_at)
 
-    def _iso_law(self, d_used_m: float, robot: _RobotNow, v_h_mps: float, rate_mps: float, now_ns: int) -> _Law:
+    def _iso_law(self, d_used_m: float, robot_toward_mps: float, v_h_mps: float, now_ns: int) -> _Law:
         """iso15066: S_p with the robot's measured speed towards the person, never below what
         the overrides in flight imply; the human speed measured only when so configured. With
         the protective stop the law then is without the in-flight floor (the robot at the
-        speed commanded, once the commands in flight have acted). With ``command_inert_s`` the
-        floor holds the commands that can act before a stop sent now would, a command is
-        judged where the separation will be when it joins them, and a robot at rest that
-        nothing can move in time needs no stop (the module docstring)."""
+        speed commanded, once the commands in flight have acted)."""
         s = self.settings
         inflight = self._inflight.max(now_ns)
         measured_vh = v_h_mps if s.human_speed == "measured" else None
-        v_toward = robot.toward_mps
-        frac, sp = iso_override(d_used_m, self.iso, robot_speed_measured_mps=v_toward,
+        frac, sp = iso_override(d_used_m, self.iso, robot_speed_measured_mps=robot_toward_mps,
                                 inflight_fraction=inflight, human_speed_mps=measured_vh,
                                 reaction_covered=s.lookahead)
 
-        def law_at(d, _iso=self.iso, _v=v_toward, _i=inflight, _h=measured_vh, _c=s.lookahead):
+        def law_at(d, _iso=self.iso, _v=robot_toward_mps, _i=inflight, _h=measured_vh, _c=s.lookahead):
             return 100.0 * iso_override(d, _iso, robot_speed_measured_mps=_v, inflight_fraction=_i,
                                         human_speed_mps=_h, reaction_covered=_c)[0]
 
-        gain_m = 0.0
-        if self._inert_s > 0.0:
-            may_move = inflight > 0.0 or robot.max_mps >= AT_REST_MPS
-            if not may_move:
-                # at rest, nothing able to act before a stop sent now would: a command is judged
-                # where the separation will be when it joins the floor, grown at its measured
-                # rate (at most the two bodies' speeds), never shrunk. Should it then be short,
-                # the stop finds the robot still at rest; once the robot may move, commands are
-                # judged where the separation is (a short one would stop a moving robot)
-                gain_m = self._inert_s * min(max(rate_mps, 0.0), self._motion_bound_mps())
-            law_now = law_at
-
-            def law_at(d, _now=law_now, _g=gain_m, _m=may_move):
-                if _m and _now(d) <= 0.0:           # short of S_p at the speed that can act: stop
-                    return 0.0
-                return _now(d + _g)
-            if not (may_move and frac <= 0.0):
-                frac, sp = iso_override(d_used_m + gain_m, self.iso, robot_speed_measured_mps=v_toward,
-                                        inflight_fraction=inflight, human_speed_mps=measured_vh,
-                                        reaction_covered=s.lookahead)
-
         if s.stops_protect:
-            def law_then(d, _iso=self.iso, _h=measured_vh, _c=s.lookahead, _g=gain_m):
+            def law_then(d, _iso=self.iso, _h=measured_vh, _c=s.lookahead):
                 # once the commands in flight have acted: the robot at the speed commanded
-                # (a command sent now joins them command_inert_s from now, the separation grown)
-                return 100.0 * iso_override(d + _g, _iso, human_speed_mps=_h, reaction_covered=_c)[0]
+                return 100.0 * iso_override(d, _iso, human_speed_mps=_h, reaction_covered=_c)[0]
         else:
             law_then = law_at
         return _Law(100.0 * frac, law_at, law_then, sp)
 
     # 4. comfort
-    def _comfort(self, law: _Law, d_used_m: float, rate_mps: float, now_ns: int) -> tuple[float, str, bool]:
+    def _comfort(self, law: _Law, d_used_m: float, d_meas_m: float, now_ns: int) -> tuple[float, str, bool]:
         """Step 4: comfort, each step of which can only lower the override: the margin below
         the law's limit, the anticipated deceleration, the restart hold, then the
-        re-acceleration limit; the result never above the law. ``rate_mps``: the measured
-        separation's rate of change. Returns (the override %, why when a step lowered it,
-        else ""; whether the margin or the easing lowered it)."""
-        ddot_mps = max(rate_mps, -self._motion_bound_mps())
+        re-acceleration limit; the result never above the law. Returns (the override %, why
+        when a step lowered it, else ""; whether the margin or the easing lowered it)."""
+        ddot_mps = max(self._separation_rate(now_ns, d_meas_m), -self._motion_bound_mps())
         out, reason, eased = self._keep_margin(law, d_used_m)
         out, reason, eased = self._ease(out, reason, eased, law, d_used_m, ddot_mps)
         out, reason = self._restart_hold(out, reason, law, d_used_m, now_ns)

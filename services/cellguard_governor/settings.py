@@ -35,7 +35,6 @@ class GovernorSettings:
     # ---- the protective action: which reaction S_p (and the look-ahead horizon) is charged for
     protective_action: str = "override"  # override: a speed change's (controller_reaction_s) | stop: the protective stop's (stop_reaction_s), the override then only slows the robot
     stop_reaction_s: float = 0.1         # protective_action stop: from the stop command at the controller until the robot brakes (StopMove), s
-    controller_reaction_min_s: float = math.nan  # protective_action stop and require_controller_status: the controller's fastest reaction to a speed change (IRB-120: 0.3 s; measure it); a command cannot move the robot before a stop sent within this less the stop's own path would act, so it bounds the robot's speed in S_p only from then on; NaN: from when it is sent, s
     # ---- the robot (per robot: stopping from full programmed speed)
     stop_time_s: float = 0.4          # T_s: the robot's stopping time from full programmed speed, s
     stop_distance_m: float = 0.25     # S_s: the robot's stopping distance from full programmed speed, m
@@ -103,19 +102,6 @@ class GovernorSettings:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name} {v}: must be finite and >= 0")
-        if not math.isnan(self.controller_reaction_min_s):
-            if not self.stops_protect:
-                raise ConfigError(f"controller_reaction_min_s {self.controller_reaction_min_s}: needs "
-                                  f"protective_action stop (with the override as the protective action "
-                                  f"every command bounds the robot's speed from when it is sent)")
-            if not self.require_controller_status:
-                raise ConfigError(f"controller_reaction_min_s {self.controller_reaction_min_s}: needs "
-                                  f"require_controller_status true (the modules in rapid/, whose resume gate "
-                                  f"restarts no faster than commanded; the modules as first released send no "
-                                  f"status and restart at the planner's old speed at once)")
-            if not 0 <= self.controller_reaction_min_s <= self.controller_reaction_s:
-                raise ConfigError(f"controller_reaction_min_s {self.controller_reaction_min_s}: must be within "
-                                  f"[0, controller_reaction_s = {self.controller_reaction_s}] s (NaN: unset)")
         if not (math.isnan(self.ease_lead_s) or 0 <= self.ease_lead_s <= 5):
             raise ConfigError(f"ease_lead_s {self.ease_lead_s}: must be within [0, 5] s (NaN: default)")
         for name in ("accel_percent_per_s", "decel_percent_per_s"):
@@ -191,18 +177,6 @@ class GovernorSettings:
         if not self.stops_protect:
             return self.reaction_time_s
         return self.sensing_latency_s + self.transport_latency_s + self.compute_latency_s + self.stop_reaction_s
-
-    @property
-    def command_inert_s(self) -> float:
-        """How long after it is sent a speed command cannot yet have moved the robot before a
-        stop sent now would act, seconds: the controller's fastest reaction to a speed change
-        (``controller_reaction_min_s``; the command may reach it at once) less the stop's own
-        path (transport + compute + ``stop_reaction_s``). 0 unless set (every command then
-        bounds the robot's speed in S_p from when it is sent)."""
-        if math.isnan(self.controller_reaction_min_s) or not self.stops_protect:
-            return 0.0
-        return max(0.0, self.controller_reaction_min_s
-                   - (self.transport_latency_s + self.compute_latency_s + self.stop_reaction_s))
 
     def reaction_budget(self) -> dict:
         action_s = self.stop_reaction_s if self.stops_protect else self.controller_reaction_s

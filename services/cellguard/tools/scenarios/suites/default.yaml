@@ -53,15 +53,10 @@ ablations:                        # run only when named (--laws): one mean turne
   iso15066_stop_no_margin: {<<: *stop, command_margin_m: 0.0}
   iso15066_stop_program_hold_0_5s: {<<: *program, restart_hold_s: 0.5}
   iso15066_stop_program_speed_1_5: {<<: *program, robot_speed_full_mps: 1.5, stop_time_s: 0.2, stop_distance_m: 0.15}
-  # candidates, not ablations:
-  # - no restart hold at all (the law still bounds every command)
+  # a candidate, not an ablation (measured 2026-12-22, bench/results/README.md: 0.6 points on the
+  # median, within the run-to-run spread; not made the default): no restart hold at all (the
+  # law still bounds every command)
   iso15066_stop_program_no_hold: {<<: *program, restart_hold_s: 0.0}
-  # - a speed command counts in S_p from when it can act: the controller's fastest reaction
-  #   0.3 s (the emulator's 300-500 ms), less the stop's own path (0.155 s): 0.145 s (needs the
-  #   controller's status: the modules in rapid/, whose resume gate the emulator plays)
-  iso15066_stop_program_inert: {<<: *program, controller_reaction_min_s: 0.3, require_controller_status: true}
-  iso15066_stop_program_inert_no_hold: {<<: *program, controller_reaction_min_s: 0.3, require_controller_status: true,
-                                        restart_hold_s: 0.0}
 
 run:
   tail_s: 1.0                     # keep recording after the script ends
