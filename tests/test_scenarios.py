@@ -119,9 +119,11 @@ def test_default_suite_covers_the_issue_matrix():
     # the ablations are runnable laws, not run unless named: each differs from its base law in
     # exactly the mean it turns off
     ablations = set(suite.laws) - set(suite.run_laws)
-    assert ablations == {"iso15066_stop_no_margin", "iso15066_stop_program_hold_0_5s", "iso15066_stop_program_speed_1_5"}
+    assert ablations == {"iso15066_stop_no_margin", "iso15066_stop_program_hold_0_5s", "iso15066_stop_program_speed_1_5",
+                         "iso15066_stop_program_no_hold"}
     program = suite.laws["iso15066_stop_program"]
-    assert {k for k in program if program[k] != suite.laws["iso15066_stop_program_hold_0_5s"].get(k)} == {"restart_hold_s"}
+    for hold in ("iso15066_stop_program_hold_0_5s", "iso15066_stop_program_no_hold"):   # and a candidate
+        assert {k for k in program if program[k] != suite.laws[hold].get(k)} == {"restart_hold_s"}, hold
     assert {k for k in program if program[k] != suite.laws["iso15066_stop_program_speed_1_5"].get(k)} == {
         "robot_speed_full_mps", "stop_time_s", "stop_distance_m"}
     stop = suite.laws["iso15066_stop"]
