@@ -29,8 +29,9 @@ What "safe" means is ``constraint``:
 - ``d_stop`` (the default, above): never within ``d_stop_m`` of the arm while moving. It knows
   the person's future, so it owes nothing to the person's possible speed: the most any law
   could keep in the emulated cell.
-- ``sp``: the ISO/TS 15066 bound a law of ``iso`` parameters keeps, with the future known only
-  for the robot's own speed choices: while moving (not in a stop) the separation is at least
+- ``sp``: the ISO/TS 15066 bound a law of ``iso`` parameters keeps. It still knows the
+  person's future, but keeps S_p, which charges the person's possible approach whatever they
+  will do: while moving (not in a stop) the separation is at least
   S_p(v) with v = ``robot_speed_full_mps`` x the speed fraction (the fastest point in any
   direction, as the laws charge it), the person still charged at v_h over T_r + T_s
   (``cellguard.core.iso15066``); a StopMove (the protective stop) may go out at any step. So
