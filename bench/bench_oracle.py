@@ -34,6 +34,11 @@ from pathlib import Path
 RUN_BY_DEFAULT = False     # six minutes of CPU; named when wanted
 
 
+def _median(values):
+    values = list(values)
+    return statistics.median(values) if values else None
+
+
 def run(results_dir: str) -> dict:
     from cellguard_mocap.motion import ArmScript
     from cellguard.tools.scenarios.oracle import CONSTRAINTS, OracleLimits, oracle
@@ -86,29 +91,20 @@ def run(results_dir: str) -> dict:
                              window_s=window, limits=limits_for(c, sc))
                 row["oracle" if c == "d_stop" else f"oracle_{c}"] = res.as_dict()
             rows[sc.name] = row
+    keys = ["oracle"] + [f"oracle_{c}" for c in constraints[1:]]    # d_stop first, then the S_p bounds
+    planned = [r for r in rows.values() if r.get("oracle")]
     per_law: dict = {}
-    names = sorted({law for r in rows.values() for law in (r.get("laws") or {})})
-    for law in names:
-        pairs = [(r["laws"][law], r["oracle"]["cycle_time_lost"]) for r in rows.values()
-                 if r.get("oracle") and r["laws"].get(law) is not None]
-        per_law[law] = {"scenarios": len(pairs),
-                        "cycle_time_lost_median": statistics.median(p[0] for p in pairs) if pairs else None,
-                        "oracle_cycle_time_lost_median": statistics.median(p[1] for p in pairs) if pairs else None}
-        for c in constraints[1:]:
-            bound = [r[f"oracle_{c}"]["cycle_time_lost"] for r in rows.values()
-                     if r.get("oracle") and r["laws"].get(law) is not None]
-            per_law[law][f"oracle_{c}_cycle_time_lost_median"] = statistics.median(bound) if bound else None
-    oracle_all = [r["oracle"]["cycle_time_lost"] for r in rows.values() if r.get("oracle")]
+    for law in sorted({law for r in rows.values() for law in (r.get("laws") or {})}):
+        had = [r for r in planned if r["laws"].get(law) is not None]
+        per_law[law] = {"scenarios": len(had), "cycle_time_lost_median": _median(r["laws"][law] for r in had),
+                        **{f"{k}_cycle_time_lost_median": _median(r[k]["cycle_time_lost"] for r in had) for k in keys}}
     result = {"against": str(against.name), "scenarios": len(rows), "wall_s": time.perf_counter() - t0,
               "limits": OracleLimits().__dict__, "constraints": constraints,
               "iso_law": iso_law if iso else None, "iso": iso.__dict__ if iso else None,
-              "oracle_cycle_time_lost_median": statistics.median(oracle_all) if oracle_all else None,
-              "oracle_min_separation_moving_m": min((r["oracle"]["min_separation_moving_m"] for r in rows.values()
-                                                     if r.get("oracle")), default=None),
+              **{f"{k}_cycle_time_lost_median": _median(r[k]["cycle_time_lost"] for r in planned) for k in keys},
+              "oracle_min_separation_moving_m": min((r["oracle"]["min_separation_moving_m"] for r in planned),
+                                                    default=None),
               "per_law": per_law, "rows": rows}
-    for c in constraints[1:]:
-        bound = [r[f"oracle_{c}"]["cycle_time_lost"] for r in rows.values() if r.get(f"oracle_{c}")]
-        result[f"oracle_{c}_cycle_time_lost_median"] = statistics.median(bound) if bound else None
     with open(Path(results_dir) / os.environ.get("CELLGUARD_BENCH_ORACLE_OUT", "oracle.json"), "w") as fh:
         json.dump(result, fh, indent=2)
     return {k: v for k, v in result.items() if k != "rows"}

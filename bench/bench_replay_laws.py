@@ -34,12 +34,8 @@ DEFAULT_SCENARIOS = ("approach_tool_head_on_1.6mps_400ms", "stand_near_path_reac
                      "steady_walk_in_tool_0.5mps_500ms")
 
 
-def _cellguard() -> str:
-    exe = Path(__file__).resolve().parents[1] / ".venv" / "bin" / "cellguard"
-    return str(exe) if exe.exists() else "cellguard"
-
-
 def run(results_dir: str) -> dict:
+    from cellguard.tools.scenarios.runner import _cellguard_exe
     from cellguard.tools.scenarios.suite import load_suite
 
     runs_dir = os.environ.get("CELLGUARD_BENCH_REPLAY_RUNS")
@@ -67,7 +63,7 @@ def run(results_dir: str) -> dict:
                 config = Path(tmp, f"{law}.json5")
                 config.write_text(json.dumps({"governor": {**suite.laws[law], "speed_supervision": False}}))
                 out = Path(tmp, f"{sc}-{law}")
-                proc = subprocess.run([_cellguard(), "replay", str(recording), "-c", str(config), "--out", str(out)],
+                proc = subprocess.run([*_cellguard_exe(), "replay", str(recording), "-c", str(config), "--out", str(out)],
                                       capture_output=True, text=True, timeout=600)
                 compare = out / "compare.json"
                 if proc.returncode != 0 or not compare.exists():
