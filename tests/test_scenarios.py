@@ -120,8 +120,11 @@ def test_default_suite_covers_the_issue_matrix():
     # exactly the mean it turns off
     ablations = set(suite.laws) - set(suite.run_laws)
     assert ablations == {"iso15066_stop_no_margin", "iso15066_stop_program_hold_0_5s", "iso15066_stop_program_speed_1_5",
-                         "iso15066_stop_program_no_hold"}
+                         "iso15066_stop_program_no_hold", "iso15066_stop_program_path"}
     program = suite.laws["iso15066_stop_program"]
+    # the path law is the program law and its learned path (the runner learns it: "learn")
+    path_law = suite.laws["iso15066_stop_program_path"]
+    assert {k: v for k, v in path_law.items() if program.get(k) != v} == {"program_path": "learn"}
     for hold in ("iso15066_stop_program_hold_0_5s", "iso15066_stop_program_no_hold"):   # and a candidate
         assert {k for k in program if program[k] != suite.laws[hold].get(k)} == {"restart_hold_s"}, hold
     assert {k for k in program if program[k] != suite.laws["iso15066_stop_program_speed_1_5"].get(k)} == {

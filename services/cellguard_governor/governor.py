@@ -59,7 +59,8 @@ import numpy as np
 
 from cellguard.core.geometry import InvalidInput, UnknownName
 from cellguard.core.iso15066 import ISO13855_K_REACH_MPS, ISO13855_K_WALK_MPS, ISO13855_SWITCH_M, iso_override
-from cellguard.core.lookahead import (HumanMotion, RobotMotion, bound_min_separation_m, geometric_min_separation_m)
+from cellguard.core.lookahead import (HumanMotion, RobotMotion, bound_min_separation_m, geometric_min_separation_m,
+                                      predicted_segments)
 from cellguard.core.speed_law import lasota_override_percent
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_governor.settings import GovernorSettings
@@ -170,7 +171,7 @@ class Governor:
     """The decision logic. ``model`` (a RobotModel) is needed for iso15066 and look-ahead;
     ``workspace`` (a Workspace on that model) for the geometric look-ahead."""
 
-    def __init__(self, settings: GovernorSettings, *, model=None, workspace=None):
+    def __init__(self, settings: GovernorSettings, *, model=None, workspace=None, program_path=None):
         self.settings = s = settings
         self.lasota = s.lasota()
         self.iso = s.iso()
@@ -179,9 +180,17 @@ class Governor:
         if s.needs_robot_state and self.motion is None:
             raise ValueError(f"law {s.law} / lookahead needs the robot model (model=...)")
         self.workspace = workspace
-        if s.lookahead and s.lookahead_method == "geometric" and workspace is None:
-            raise ValueError("geometric look-ahead needs a Workspace (workspace=...)")
+        if s.needs_workspace and workspace is None:
+            raise ValueError("the geometric look-ahead and the program path need a Workspace (workspace=...)")
         self.n_joints = model.chain.n_joints if model is not None else 0
+        if s.program_path and program_path is None:
+            raise ValueError("program_path is set: the learned path is needed (program_path=ProgramPath)")
+        if program_path is not None and program_path.n_joints != self.n_joints:
+            raise ValueError(f"program path {s.program_path!r} has {program_path.n_joints} joints, "
+                             f"the robot model {self.n_joints}")
+        self.path = program_path if s.program_path else None
+        self._path_cache = None              # (when, measured separation then, the predicted separations)
+        self._path_period_ns = int(s.program_path_period_s * 1e9)
         self._snapshot = None            # robot link twists at the newest robot state
         if self.motion is not None:
             self._q_lo_list = (self.motion.lower_rad - 0.01).tolist()
@@ -613,7 +622,8 @@ class Governor:
         if self.is_iso:
             cmd.protective_distance_m = law.protective_distance_m
         cmd.law_override_percent = law.percent
-        out, reason, eased = self._comfort(law, d_used_m, d_meas_m, now_ns)
+        ahead = self._path_separations(est, robot, d_meas_m, law, now_ns) if self.path is not None else None
+        out, reason, eased = self._comfort(law, d_used_m, d_meas_m, now_ns, ahead)
         self.started = True
         self.last_valid_ns = now_ns
         if self.latched:
@@ -729,15 +739,73 @@ class Governor:
             law_then = law_at
         return _Law(100.0 * frac, law_at, law_then, sp)
 
+    # 3b. the robot's future along its learned program path (comfort only)
+    def _path_separations(self, est, robot: _RobotNow, d_meas_m: float, law: _Law,
+                          now_ns: int) -> tuple[float, ...] | None:
+        """The separation predicted at each of the easing's instants (lead + tau, EASE_STEPS)
+        with the robot following its learned program path and the person moving on at its
+        measured velocity; None when the robot is on no learned pass, or when no closing the
+        robot and the person could manage would let the easing bind (the easing then runs on
+        the separation's rate, as without a path).
+
+        Each value is the least over the path from now to that instant: the robot, at the
+        largest override in flight, gets at most that far along; at a lower one it is somewhere
+        before. Queries: the robot posed at 1/2 and 1 lead and at lead + 1/2 and 1 of the
+        easing time of program time x override, the person at the same instants (now: the
+        measured separation); the easing's steps take the least up to the next of them. They
+        are made every ``program_path_period_s`` at most; in between the last ones are used,
+        less however much the measured separation has shrunk since."""
+        s = self.settings
+        lead_s = self._ease_lead_s
+        t_ease_s = 100.0 / self._ease_rate if math.isfinite(self._ease_rate) else 0.0
+        horizon_s = lead_s + t_ease_s
+        v_h = self.iso.human_speed_mps if math.isfinite(self.iso.human_speed_mps) else 0.0
+        closing_mps = max(v_h, ISO13855_K_REACH_MPS) + s.robot_speed_full_mps
+        if law.then(d_meas_m - closing_mps * horizon_s - s.command_margin_m) >= 100.0:
+            self._path_cache = None
+            return None                     # too far for any easing: nothing to predict
+        cache = self._path_cache
+        if cache is not None and now_ns - cache[0] < self._path_period_ns:
+            shrink = min(0.0, d_meas_m - cache[1])
+            return tuple(v + shrink for v in cache[2])
+        if est is None or not len(est.names):
+            self._tally("program_path_no_person")
+            return None
+        frac = max(self._inflight.max(now_ns), 0.0)
+        instants = (0.5 * lead_s, lead_s, lead_s + 0.5 * t_ease_s, horizon_s)
+        matches = self.path.locate(robot.q, robot.qd, tolerance_rad=s.program_path_tolerance_rad,
+                                   horizon_tau_s=frac * horizon_s)
+        if not matches:
+            self._tally("program_path_off")
+            self._path_cache = None
+            return None
+        self._tally("program_path_on")
+        least, running = [], d_meas_m
+        for tau_s in instants:
+            segs = predicted_segments(est, tau_s, mode="extrapolate", human_speed_mps=0.0)
+            for m in matches:
+                q = self.path.ahead(m, frac * tau_s)
+                running = min(running, self.workspace.min_distance(q, segs).distance_m)
+            least.append(running)
+        # EASE_STEPS (0, 1/4, 1/2, 3/4, 1 of the easing time) -> the least up to the next instant
+        by_step = {0.0: least[1], 0.25: least[2], 0.5: least[2], 0.75: least[3], 1.0: least[3]}
+        out = tuple(by_step[k] for k in self._ease_steps)
+        self._path_cache = (now_ns, d_meas_m, out)
+        return out
+
+    def _tally(self, name: str) -> None:
+        self.counters[name] = self.counters.get(name, 0) + 1
+
     # 4. comfort
-    def _comfort(self, law: _Law, d_used_m: float, d_meas_m: float, now_ns: int) -> tuple[float, str, bool]:
+    def _comfort(self, law: _Law, d_used_m: float, d_meas_m: float, now_ns: int,
+                 ahead: tuple[float, ...] | None = None) -> tuple[float, str, bool]:
         """Step 4: comfort, each step of which can only lower the override: the margin below
         the law's limit, the anticipated deceleration, the restart hold, then the
         re-acceleration limit; the result never above the law. Returns (the override %, why
         when a step lowered it, else ""; whether the margin or the easing lowered it)."""
         ddot_mps = max(self._separation_rate(now_ns, d_meas_m), -self._motion_bound_mps())
         out, reason, eased = self._keep_margin(law, d_used_m)
-        out, reason, eased = self._ease(out, reason, eased, law, d_used_m, ddot_mps)
+        out, reason, eased = self._ease(out, reason, eased, law, d_used_m, ddot_mps, ahead)
         out, reason = self._restart_hold(out, reason, law, d_used_m, now_ns)
         out, reason = self._limit_reacceleration(out, reason, now_ns)
         return min(max(out, 0.0), law.percent, 100.0), reason, eased
@@ -754,7 +822,7 @@ class Governor:
         return out, "", False
 
     def _ease(self, out: float, reason: str, eased: bool, law: _Law, d_used_m: float,
-              ddot_mps: float) -> tuple[float, str, bool]:
+              ddot_mps: float, ahead: tuple[float, ...] | None = None) -> tuple[float, str, bool]:
         """Anticipated deceleration: where the measured separation shrinks at rate ddot, the
         override stays below law(d + ddot (lead + tau) - margin) + rate tau, so that it never
         has to fall faster than ``rate``; with a lead (the delay before a command acts) the
@@ -767,6 +835,17 @@ class Governor:
         action the anticipation keeps the floor: its early 0 is what brings a 0.6 s-late
         override to rest before the law's stop."""
         lead_s, rate, margin = self._ease_lead_s, self._ease_rate, self.settings.command_margin_m
+        if ahead is not None and math.isfinite(rate) and out > 0:
+            # the separation predicted along the learned program path, in place of its rate:
+            # the program's next move towards the person is seen before it starts
+            t_ease_s = 100.0 / rate
+            for k, d_ahead_m in zip(self._ease_steps, ahead):
+                cap = law.then(d_ahead_m - margin) + rate * t_ease_s * k
+                if cap < out:
+                    out = cap
+                    eased = True
+                    reason = "easing ahead of the program's path"
+            return out, reason, eased
         if ddot_mps < 0 and math.isfinite(rate) and out > 0:
             t_ease_s = 100.0 / rate
             for k in self._ease_steps:

@@ -29,9 +29,10 @@ from __future__ import annotations
 import queue
 import sys
 
+from cellguard.core.program_path import PathError, ProgramPath
 from cellguard.core.robot_model import load_robot_model
 from cellguard.core.workspace import Workspace
-from cellguard.runtime.config import ProcessSettings, parse_service_command_line
+from cellguard.runtime.config import ConfigError, ProcessSettings, parse_service_command_line
 from cellguard.runtime.messages import MessageError, Stamper, add_trace, decode_received, now_ns, seal_speed_command
 from cellguard.runtime.service import InputExpiry, ServiceRuntime, serve_inputs
 from cellguard.runtime.streams import encoding_for
@@ -44,12 +45,17 @@ __all__ = ["Governor", "GovernorSettings", "build_governor", "run", "main"]
 
 def build_governor(settings: GovernorSettings) -> Governor:
     """A Governor with the robot model and workspace its settings need."""
-    model = workspace = None
+    model = workspace = path = None
     if settings.needs_model:
         model = load_robot_model(settings.urdf or None)
-        if settings.lookahead and settings.lookahead_method == "geometric":
+        if settings.needs_workspace:
             workspace = Workspace(model)
-    return Governor(settings, model=model, workspace=workspace)
+    if settings.program_path:
+        try:
+            path = ProgramPath.load(settings.program_path)
+        except PathError as exc:
+            raise ConfigError(f"program_path: {exc}") from None
+    return Governor(settings, model=model, workspace=workspace, program_path=path)
 
 
 def reset_reply(outcome: ResetOutcome, stamper: Stamper) -> pb.ResetReply:
@@ -190,7 +196,11 @@ class GovernorLoop:
 def main(argv=None) -> int:
     cmd = parse_service_command_line("governor", GovernorSettings, argv, description=__doc__.splitlines()[0])
     bus, settings = cmd.bus, cmd.settings
-    run(bus, settings, process=cmd.process)
+    try:
+        run(bus, settings, process=cmd.process)
+    except ConfigError as exc:       # what the settings name but cannot be read (program_path)
+        print(f"cellguard-governor: configuration error: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

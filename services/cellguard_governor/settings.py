@@ -53,6 +53,10 @@ class GovernorSettings:
     lookahead_horizon_s: float = math.nan  # look-ahead horizon, s; NaN: T_r (iso15066) or T_r + T_s (lasota)
     lookahead_steps: int = 4          # look-ahead: robot poses evaluated over the horizon
     human_prediction: str = "grow"       # grow (radius += v_h tau) | extrapolate (measured velocity)
+    # ---- the robot's future from its program (comfort only: S_p and the stop are unchanged)
+    program_path: str = ""               # the program's path learned from its cycles (cellguard learn-path, .npz): the easing predicts the separation along it; "" off
+    program_path_period_s: float = 0.02  # program_path: the prediction's distance queries at most this often (in between: the last ones, less the measured separation's shrinking), s
+    program_path_tolerance_rad: float = 0.05  # program_path: the robot is on the learned path when every joint is within this of it, rad (else the easing falls back to the separation's rate)
     # ---- comfort (never above the law)
     accel_percent_per_s: float = 400.0   # re-acceleration limit, %/s (inf: none)
     decel_percent_per_s: float = 400.0   # anticipated deceleration rate when the separation shrinks, %/s (inf: none)
@@ -138,6 +142,12 @@ class GovernorSettings:
             raise ConfigError(f"lookahead_horizon_s {self.lookahead_horizon_s}: must be within [0, 5] s (NaN: default)")
         if not 1 <= self.lookahead_steps <= 64:
             raise ConfigError(f"lookahead_steps {self.lookahead_steps}: must be within 1..64")
+        if self.program_path and self.law != "iso15066":
+            raise ConfigError(f"program_path {self.program_path!r}: only with law iso15066 (its easing uses it)")
+        if not 0 <= self.program_path_period_s <= 0.1:
+            raise ConfigError(f"program_path_period_s {self.program_path_period_s}: must be within [0, 0.1] s")
+        if not 0 < self.program_path_tolerance_rad <= 0.5:
+            raise ConfigError(f"program_path_tolerance_rad {self.program_path_tolerance_rad}: must be within (0, 0.5] rad")
         if not (math.isfinite(self.clock_tolerance_s) and self.clock_tolerance_s > 0):
             raise ConfigError(f"clock_tolerance_s {self.clock_tolerance_s}: must be > 0")
         if not (math.isfinite(self.consistency_tolerance_m) and self.consistency_tolerance_m > 0):
@@ -253,9 +263,14 @@ class GovernorSettings:
 
     @property
     def needs_human(self) -> bool:
-        return self.human_speed == "measured" or (
+        return self.human_speed == "measured" or bool(self.program_path) or (
             self.lookahead and (self.lookahead_method == "geometric" or self.human_prediction == "extrapolate"))
 
     @property
     def needs_model(self) -> bool:
         return self.needs_robot_state
+
+    @property
+    def needs_workspace(self) -> bool:
+        """Distance queries of predicted poses: the geometric look-ahead, the program path."""
+        return (self.lookahead and self.lookahead_method == "geometric") or bool(self.program_path)

@@ -22,6 +22,7 @@ COMMANDS = {
     "calibrate-frame": ("cellguard.tools.calibration", "main_calibrate_frame", "base_from_mocap from point pairs"),
     "calibrate-body": ("cellguard.tools.calibrate_body", "main", "whole-body segment lengths and radii from a recording"),
     "safety-report": ("cellguard.tools.safety_report", "main", "S_p, safe d_stop per robot speed, reaction budget, speed-law plots"),
+    "learn-path": ("cellguard.tools.learn_path", "main", "the robot program's path from a recording (the governor's program_path)"),
     "reset": ("cellguard.tools.reset_cli", "main", "operator reset of the governor's latched fault"),
     "scenarios": ("cellguard.tools.scenarios.cli", "main", "closed-loop safety scenarios: run a suite per speed law, report"),
     "fleet": ("cellguard.tools.fleet", "main", "fleet operations: Prometheus targets and Zenoh routers from the plant inventory"),

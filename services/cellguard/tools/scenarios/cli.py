@@ -52,7 +52,7 @@ def run_selection(suite, scenarios, laws, out: Path, *, plots: bool = True, resu
     # local: running and reporting pull in the governor, the bus and the recording reader (0.3 s at
     # import); `list` and `check` read the suite only
     from cellguard.tools.scenarios.report import write_report
-    from cellguard.tools.scenarios.runner import run_scenario
+    from cellguard.tools.scenarios.runner import run_scenario, with_learned_paths
     from cellguard.tools.scenarios.truth import evaluate_run, truth_workspaces
 
     out.mkdir(parents=True, exist_ok=True)
@@ -63,6 +63,7 @@ def run_selection(suite, scenarios, laws, out: Path, *, plots: bool = True, resu
         meta["previous_passes"] = old.pop("previous_passes", []) + [old]
     (out / "meta.json").write_text(json.dumps(meta, indent=2))
     t_start = time.monotonic()
+    suite = with_learned_paths(suite, laws, scenarios, out, log=log)
     n = len(scenarios) * len(laws)
     k = 0
     for sc in scenarios:

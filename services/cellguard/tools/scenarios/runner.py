@@ -19,6 +19,7 @@ Nothing here judges the outcome: ``cellguard.tools.scenarios.truth`` does, from 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import json
 import os
 import shutil
@@ -76,6 +77,64 @@ def law_available(section: dict) -> tuple[bool, str]:
     except (ConfigError, TypeError, ValueError) as exc:
         return False, str(exc)
     return True, ""
+
+
+# ---------------------------------------------------------------------------- the program's path
+LEARN_PATH = "learn"
+"""A law's ``program_path: learn``: the runner learns the robot program's path first
+(``learn_program_path``) and gives the law the file."""
+LEARN_CYCLES = 2.0
+
+
+def learn_program_path(suite: Suite, law: str, out_dir: str | os.PathLike, *, program_speed_fraction: float,
+                       reaction_delay_ms: float, log=print) -> Path:
+    """The robot program's path as a cell learns it: the whole cell run with the person far
+    away for ``LEARN_CYCLES`` cycles of the program and more, under ``law`` without a path,
+    then ``cellguard learn-path`` on its recording (``program_path.learn_from_recording``).
+    Returns the file (kept: a second call, or ``--resume``, reuses it). Raises RuntimeError
+    when the run fails."""
+    from cellguard.core.program_path import learn_from_recording
+
+    out = Path(out_dir)
+    path = out / "program_path.npz"
+    if path.exists():
+        return path
+    period_s = Program(program_speed_fraction).trajectory.period_s
+    script = {"start_m": [0.0, -4.0, 0.1], "reach_dir": [0.0, 1.0, 0.0],
+              "moves": [{"label": "away", "hold_s": LEARN_CYCLES * period_s + 1.0}]}
+    scenario = Scenario(name="learn_program_path", kind="script", script=script,
+                        program_speed_fraction=program_speed_fraction, reaction_delay_ms=reaction_delay_ms,
+                        description="the person away: the robot runs its program for the path to be learned")
+    section = {k: v for k, v in suite.laws[law].items() if k != "program_path"}
+    learning = dataclasses.replace(suite, laws={**suite.laws, "learn_program_path": section})
+    log(f"learning the program's path: {LEARN_CYCLES:g} cycles with the person away, under {law} without a path")
+    rec = run_scenario(scenario, learning, "learn_program_path", out / "run", log=log)
+    if rec.get("status") != "ran":
+        raise RuntimeError(f"the run to learn the program's path failed: {rec.get('reason', rec.get('status'))}")
+    learned = learn_from_recording(rec["recording"])
+    learned.save(path)
+    log(f"  learned {len(learned.q_rad)} samples, {learned.duration_s:.1f} s of program time: {path}")
+    return path
+
+
+def with_learned_paths(suite: Suite, laws, scenarios, out_dir: str | os.PathLike, *, log=print) -> Suite:
+    """``suite`` with every law of ``laws`` whose ``program_path`` is ``learn`` given the path
+    learned for the scenarios' robot program (one learning run for them all)."""
+    learners = [law for law in laws if (suite.laws.get(law) or {}).get("program_path") == LEARN_PATH]
+    if not learners:
+        return suite
+    programs = {(sc.program_speed_fraction,) for sc in scenarios}
+    if len(programs) != 1:
+        raise RuntimeError(f"laws {', '.join(learners)} learn the program's path, but the scenarios run "
+                           f"{len(programs)} programs (program_speed_fraction): run them apart")
+    (fraction,) = next(iter(programs))
+    delay = scenarios[0].reaction_delay_ms if scenarios else 400.0
+    path = learn_program_path(suite, learners[0], Path(out_dir) / "program_path", program_speed_fraction=fraction,
+                              reaction_delay_ms=delay, log=log)
+    laws_now = dict(suite.laws)
+    for law in learners:
+        laws_now[law] = {**suite.laws[law], "program_path": str(path)}
+    return dataclasses.replace(suite, laws=laws_now)
 
 
 # ---------------------------------------------------------------------------- program clock

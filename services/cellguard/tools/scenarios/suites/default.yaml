@@ -57,6 +57,11 @@ ablations:                        # run only when named (--laws): one mean turne
   # median, within the run-to-run spread; not made the default): no restart hold at all (the
   # law still bounds every command)
   iso15066_stop_program_no_hold: {<<: *program, restart_hold_s: 0.0}
+  # the program law with the robot's future from its program: the runner first runs the cell
+  # with the person away for two cycles and learns the path from that recording (`cellguard
+  # learn-path`); the easing then predicts the separation along it (comfort only: S_p and the
+  # protective stop are the program law's)
+  iso15066_stop_program_path: {<<: *program, program_path: learn}
 
 run:
   tail_s: 1.0                     # keep recording after the script ends
