@@ -16,26 +16,12 @@ from cellguard_emulator.trajectory import PickPlaceTrajectory
 from cellguard_governor.governor import Governor
 from cellguard_governor.main import build_governor
 from cellguard_governor.settings import GovernorSettings
-from test_governor_logic import Feed
+from test_governor_logic import Feed, model, workspace  # noqa: F401  (model, workspace: the fixtures)
 
 TRAJ = PickPlaceTrajectory()
 PLACE = [s for s in TRAJ._segments if not s.dq_rad.any()][1]      # the dwell at the place point
 LEAVE_TAU_S = PLACE.start_tau_s + PLACE.duration_s
 PROGRAM_LAW = load_suite(None).laws["iso15066_stop_program"]
-
-
-@pytest.fixture(scope="module")
-def model():
-    from cellguard.core.robot_model import load_robot_model
-
-    return load_robot_model()
-
-
-@pytest.fixture(scope="module")
-def workspace(model):
-    from cellguard.core.workspace import Workspace
-
-    return Workspace(model)
 
 
 @pytest.fixture(scope="module")
