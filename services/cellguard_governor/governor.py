@@ -23,7 +23,9 @@ per step):
 3. the law (``_law``): lasota alpha(d), or the largest override keeping d >= S_p (iso15066).
 4. comfort (``_comfort``), each of which can only lower the override, in this order: a margin
    below the law's limit (``command_margin_m``), anticipated deceleration (with the protective
-   stop judged by the law as it will be once the commands in flight have acted), the restart
+   stop judged by the law as it will be once the commands in flight have acted; with a learned
+   ``program_path``, wherever the robot is on it, the separation predicted along the path,
+   ``_path_separations``, in place of the separation's rate), the restart
    hold (after a stop, the separation must stay above the stop threshold plus a hysteresis for
    ``restart_hold_s``), and the re-acceleration limit. So no ramp ever makes the override
    higher than the law allows at that instant, and no ramp delays a stop.
@@ -169,7 +171,8 @@ class _InForceMax:
 
 class Governor:
     """The decision logic. ``model`` (a RobotModel) is needed for iso15066 and look-ahead;
-    ``workspace`` (a Workspace on that model) for the geometric look-ahead."""
+    ``workspace`` (a Workspace on that model) for the geometric look-ahead and the program
+    path; ``program_path`` (a ``ProgramPath``, ``cellguard learn-path``) when the settings name one."""
 
     def __init__(self, settings: GovernorSettings, *, model=None, workspace=None, program_path=None):
         self.settings = s = settings
