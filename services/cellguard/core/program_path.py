@@ -90,9 +90,10 @@ class ProgramPath:
     @classmethod
     def learn(cls, samples: Iterable[tuple[int, object, float]], *, joint_names=(), source: str = "") -> "ProgramPath":
         """From (stamp_ns, q_rad, applied override fraction) in time order: the fraction the
-        controller applied then (0: held, or not running), in force until the next sample. Of the samples, one is kept per
-        ``MIN_SAMPLE_TAU_S`` of program time or ``MIN_SAMPLE_STEP_RAD`` of motion; a gap over
-        ``MAX_GAP_S`` adds no program time (nothing is known of what the robot did in it)."""
+        controller applied then (0: held, or not running), in force until the next sample. Of
+        the samples, one is kept per ``MIN_SAMPLE_TAU_S`` of program time or
+        ``MIN_SAMPLE_STEP_RAD`` of motion; a gap over ``MAX_GAP_S`` adds no program time
+        (nothing is known of what the robot did in it)."""
         qs: list[np.ndarray] = []
         taus: list[float] = []
         tau = 0.0
