@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from cellguard.core.program_path import PathError, ProgramPath, learn_from_recording
+from cellguard.core.program_path import PathError, ProgramPath
+from cellguard.tools.learn_path import learn_from_recording
 from cellguard.tools.cli import main as cli_main
 from cellguard.telemetry.recording import McapBusWriter
 from cellguard.v1 import messages_pb2 as pb

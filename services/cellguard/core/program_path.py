@@ -22,8 +22,8 @@ recovery), and whoever predicts from it must fall back to what it does without o
 ``ahead(match, tau_s)`` is the joints ``tau_s`` of program time further along the path.
 
 File: ``save`` / ``load`` (.npz: ``q_rad``, ``tau_s``, ``joint_names``, ``source``).
-``learn_from_recording`` reads a cell's recording (robot_state, controller_status), as
-``cellguard learn-path`` does.
+``cellguard.tools.learn_path.learn_from_recording`` learns one from a cell's recording
+(``cellguard learn-path``).
 """
 
 from __future__ import annotations
@@ -195,29 +195,3 @@ class ProgramPath:
                 raise PathError(f"{path}: {exc}") from None
             raise PathError(f"{path}: not a learned program path ({type(exc).__name__}: {exc})") from None
 
-
-def learn_from_recording(recording, *, min_override_percent: float = 0.0) -> ProgramPath:
-    """The path of the program a recording shows: each robot_state's joints with the override
-    the newest controller_status says the motion task applied (0 while StopMove holds it or
-    it did not acknowledge; samples before the first status are skipped: at what speed they
-    ran is unknown). Raises PathError when it shows no motion."""
-    # local: the recording reader pulls in mcap; the governor needs only ProgramPath.load
-    from cellguard.tools.report import iter_recording
-    from cellguard.v1 import messages_pb2 as pb
-
-    def samples():
-        status = None
-        for stream, _topic, msg, _log in iter_recording(recording, ("robot_state", "controller_status"),
-                                                          log_time_order=True):
-            if stream == "controller_status":
-                status = msg
-                continue
-            if status is None or msg.stale or not msg.positions_rad:
-                continue
-            applied = status.applied_override_percent
-            running = status.acknowledged and status.held != pb.ControllerStatus.TRI_TRUE
-            frac = applied / 100.0 if running and applied >= min_override_percent else 0.0
-            yield msg.joints_stamp_ns or msg.header.stamp_ns, list(msg.positions_rad), frac
-
-    paths = ", ".join(str(p) for p in (recording if isinstance(recording, (list, tuple)) else [recording]))
-    return ProgramPath.learn(samples(), source=paths)

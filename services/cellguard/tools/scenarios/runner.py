@@ -38,6 +38,7 @@ from cellguard.runtime.bus import open_session
 from cellguard.runtime.config import BusSettings, ConfigError, load_settings
 from cellguard.runtime.streams import key
 from cellguard.telemetry.recording_files import segments
+from cellguard.tools.learn_path import learn_from_recording
 from cellguard.v1 import messages_pb2 as pb
 from cellguard_governor.settings import GovernorSettings
 from cellguard_mocap.motion import DEFAULT_ARM, ArmScript
@@ -90,11 +91,9 @@ def learn_program_path(suite: Suite, law: str, out_dir: str | os.PathLike, *, pr
                        reaction_delay_ms: float, log=print) -> Path:
     """The robot program's path as a cell learns it: the whole cell run with the person far
     away for ``LEARN_CYCLES`` cycles of the program and more, under ``law`` without a path,
-    then ``cellguard learn-path`` on its recording (``program_path.learn_from_recording``).
+    then ``cellguard learn-path`` on its recording (``learn_path.learn_from_recording``).
     Returns the file (kept: a second call, or ``--resume``, reuses it). Raises RuntimeError
     when the run fails."""
-    from cellguard.core.program_path import learn_from_recording
-
     out = Path(out_dir)
     path = out / "program_path.npz"
     if path.exists():
