@@ -838,26 +838,23 @@ class Governor:
         action the anticipation keeps the floor: its early 0 is what brings a 0.6 s-late
         override to rest before the law's stop."""
         lead_s, rate, margin = self._ease_lead_s, self._ease_rate, self.settings.command_margin_m
-        if ahead is not None and math.isfinite(rate) and out > 0:
+        if not (math.isfinite(rate) and out > 0):
+            return out, reason, eased
+        t_ease_s = 100.0 / rate
+        taus_s = [t_ease_s * k for k in self._ease_steps]
+        if ahead is not None:
             # the separation predicted along the learned program path, in place of its rate:
             # the program's next move towards the person is seen before it starts
-            t_ease_s = 100.0 / rate
-            for k, d_ahead_m in zip(self._ease_steps, ahead):
-                cap = law.then(d_ahead_m - margin) + rate * t_ease_s * k
-                if cap < out:
-                    out = cap
-                    eased = True
-                    reason = "easing ahead of the program's path"
+            predicted, why = ahead, "easing ahead of the program's path"
+        elif ddot_mps < 0:
+            predicted = [d_used_m + ddot_mps * (lead_s + tau_s) for tau_s in taus_s]
+            why = "easing to rest ahead of the stop" if lead_s > 0 else "easing down"
+        else:
             return out, reason, eased
-        if ddot_mps < 0 and math.isfinite(rate) and out > 0:
-            t_ease_s = 100.0 / rate
-            for k in self._ease_steps:
-                tau_s = t_ease_s * k
-                cap = law.then(d_used_m + ddot_mps * (lead_s + tau_s) - margin) + rate * tau_s
-                if cap < out:
-                    out = cap
-                    eased = True
-                    reason = "easing to rest ahead of the stop" if lead_s > 0 else "easing down"
+        for tau_s, d_m in zip(taus_s, predicted):
+            cap = law.then(d_m - margin) + rate * tau_s
+            if cap < out:
+                out, eased, reason = cap, True, why
         return out, reason, eased
 
     def _restart_hold(self, out: float, reason: str, law: _Law, d_used_m: float, now_ns: int) -> tuple[float, str]:

@@ -122,11 +122,11 @@ def with_learned_paths(suite: Suite, laws, scenarios, out_dir: str | os.PathLike
     learners = [law for law in laws if (suite.laws.get(law) or {}).get("program_path") == LEARN_PATH]
     if not learners:
         return suite
-    programs = {(sc.program_speed_fraction,) for sc in scenarios}
-    if len(programs) != 1:
+    fractions = {sc.program_speed_fraction for sc in scenarios}
+    if len(fractions) != 1:
         raise RuntimeError(f"laws {', '.join(learners)} learn the program's path, but the scenarios run "
-                           f"{len(programs)} programs (program_speed_fraction): run them apart")
-    (fraction,) = next(iter(programs))
+                           f"{len(fractions)} programs (program_speed_fraction): run them apart")
+    (fraction,) = fractions
     delay = scenarios[0].reaction_delay_ms if scenarios else 400.0
     path = learn_program_path(suite, learners[0], Path(out_dir) / "program_path", program_speed_fraction=fraction,
                               reaction_delay_ms=delay, log=log)
