@@ -398,7 +398,12 @@ def run(bus, settings: GatewaySettings, *, process: ProcessSettings | None = Non
     host, port = parse_controller_url(settings.controller)
     with ServiceRuntime("abb-gateway", bus, settings, process=process) as rt:
         frames = ControllerInput(rt, settings, host, port)
-        actuation_pub = rt.publisher("actuation")
+        # Telemetry, published by the loop in bursts (the records queued while it did not run):
+        # batched, not express. Express puts one sample per batch, and the REAL_TIME queue's 16
+        # batches dropped 2-155 of about 1,200 records per fuzz campaign on a loaded host
+        # (tests/test_fuzz_corpus.py); each record carries its own stamps, so batching delays
+        # nothing it measures.
+        actuation_pub = rt.publisher("actuation", express=False)
         actuation_stamper = Stamper("abb-gateway")
         egm = None
         if settings.joints_source == "egm":
